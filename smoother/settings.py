@@ -1,0 +1,101 @@
+"""Estimator settings: frozen dataclasses read from the tables of a case file.
+
+Each table of ``case.toml`` named in `TABLES` maps onto one dataclass; every
+field has a documented default and unit (``metadata['doc']``), so a case with
+only the keys of interface.md runs.  `case.settings_from_table` validates a
+table against its dataclass (unknown keys with a suggestion, wrong types).
+Defaults were chosen by measurement; see docs/design/.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+
+def _f(default, doc: str, choices: tuple | None = None, minimum: float | None = None,
+       exclusive_minimum: bool = False):
+    return field(default=default, metadata={"doc": doc, "choices": choices, "minimum": minimum,
+                                            "exclusive_minimum": exclusive_minimum})
+
+
+@dataclass(frozen=True)
+class SmootherSettings:
+    """Table ``[smoother]``: the multiple-shooting batch smoother of one arc."""
+
+    shooting_interval_s: float = _f(20.0, "spacing of the shooting nodes, s", minimum=0.0, exclusive_minimum=True)
+    max_step_s: float = _f(2.0, "longest integrator step inside a shooting interval, s", minimum=0.0,
+                           exclusive_minimum=True)
+    dipole: str = _f("auto", "residual dipole model: none, constant, linear (piecewise linear in time) or auto "
+                     "(chosen from held-out readings)", choices=("auto", "none", "constant", "linear"))
+    dipole_knot_s: float = _f(300.0, "spacing of the dipole knots when dipole = linear, s", minimum=0.0,
+                              exclusive_minimum=True)
+    dipole_rate_sigma_Am2_per_s: float = _f(1e-4, "smoothness prior: 1-sigma change of the dipole per second "
+                                            "between knots, A m^2/s", minimum=0.0, exclusive_minimum=True)
+    bias: str = _f("constant", "bias model: constant or linear (piecewise linear, knots as the dipole)",
+                   choices=("constant", "linear"))
+    bias_rate_sigma_nT_per_s: float = _f(0.5, "smoothness prior of a drifting bias, nT/s", minimum=0.0,
+                                         exclusive_minimum=True)
+    torque_noise_Nm: float = _f(0.0, "1-sigma of a constant process-noise torque per shooting interval, N m; "
+                                "0 switches it off", minimum=0.0)
+    robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))
+    huber_threshold: float = _f(3.0, "Huber threshold in units of the noise sigma", minimum=0.0,
+                                exclusive_minimum=True)
+    hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact", choices=("gauss-newton", "exact"))
+    max_iter: int = _f(200, "IPOPT iteration limit", minimum=1)
+    chi2_accept: float = _f(3.0, "largest accepted chi-square per reading before re-seeding", minimum=0.0,
+                            exclusive_minimum=True)
+    max_reseeds: int = _f(3, "re-seeds tried when a solve is not accepted", minimum=0)
+
+
+@dataclass(frozen=True)
+class SeedSettings:
+    """Table ``[seed]``: the differential-evolution global search that seeds the smoother."""
+
+    subarc_s: float = _f(300.0, "length of the sub-arc the search fits, s", minimum=0.0, exclusive_minimum=True)
+    max_rate_deg_s: float = _f(5.0, "bound on each rate component searched, deg/s", minimum=0.0,
+                               exclusive_minimum=True)
+    max_dipole_Am2: float = _f(0.2, "bound on each dipole component searched, A m^2 (0: no dipole)", minimum=0.0)
+    population: int = _f(60, "DE population size", minimum=5)
+    generations: int = _f(150, "DE generation limit", minimum=1)
+    restarts: int = _f(2, "independent DE runs; the best is kept", minimum=1)
+    seed: int = _f(1, "random seed of the search (deterministic)")
+    step_s: float = _f(2.0, "integration step of the search's propagation, s", minimum=0.0,
+                       exclusive_minimum=True)
+
+
+@dataclass(frozen=True)
+class EkfSettings:
+    """Table ``[ekf]``: the extended Kalman filter baseline (state q, ω, m_res, ΔB)."""
+
+    init: str = _f("seed", "initialisation: seed (the DE search) or blind (identity, zero rate, large covariance)",
+                   choices=("seed", "blind"))
+    scale: str = _f("calibration", "where k comes from: calibration (attitude-independent) or smoother",
+                    choices=("calibration", "smoother"))
+    sigma_torque_Nm: float = _f(1e-8, "disturbance-torque noise density, N m / sqrt(Hz)", minimum=0.0)
+    sigma_dipole_Am2: float = _f(1e-4, "dipole random-walk density, A m^2 / sqrt(s)", minimum=0.0)
+    sigma_bias_nT: float = _f(0.5, "bias random-walk density, nT / sqrt(s)", minimum=0.0)
+    max_step_s: float = _f(1.0, "longest prediction step, s", minimum=0.0, exclusive_minimum=True)
+
+
+@dataclass(frozen=True)
+class WindowSettings:
+    """Table ``[windows]``: the sliding-window smoother for long arcs."""
+
+    length_s: float = _f(3600.0, "window length, s", minimum=0.0, exclusive_minimum=True)
+    overlap_s: float = _f(600.0, "overlap of consecutive windows, s", minimum=0.0)
+    max_gap_s: float = _f(600.0, "longest telemetry gap bridged by the dynamics; longer starts a new segment, s",
+                          minimum=0.0, exclusive_minimum=True)
+
+
+#: Case-file table name -> settings dataclass.
+TABLES: dict[str, type] = {
+    "smoother": SmootherSettings,
+    "seed": SeedSettings,
+    "ekf": EkfSettings,
+    "windows": WindowSettings,
+}
+
+
+def describe(cls) -> list[tuple[str, object, str]]:
+    """(name, default, doc) of every field of a settings dataclass, for docs and `--help`."""
+    return [(f.name, f.default, f.metadata.get("doc", "")) for f in fields(cls)]
