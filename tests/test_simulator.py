@@ -1,0 +1,260 @@
+"""Tests of smoother.simulator: the spec, the re-epoched orbit, the truth motion, the readings, the files."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from smoother import attitude as att
+from smoother import dynamics as dyn
+from smoother.case import load_case
+from smoother.environment import environment_at
+from smoother.errors import CaseError
+from smoother.orbit import parse_tle, propagate_teme
+from smoother.simulator import (PROXY_TLE, Spec, j2_secular_rates, load_spec, reepoch_tle, simulate,
+                                simulate_spec)
+from smoother.telemetry import read_telemetry, read_truth
+from smoother.times import parse_utc
+
+CASES = Path(__file__).resolve().parent.parent / "cases"
+
+#: A short clean arc: every defect off (noise stays on).
+CLEAN = Spec().replace(
+    run={"duration_s": 300.0},
+    sensor={"round_to_counts": False},
+    bias_drift={"enabled": False}, dipole={"enabled": False}, disturbance={"enabled": False},
+    field_error={"enabled": False},
+)
+
+
+# --------------------------------------------------------------------------- orbit
+
+
+def test_reepoch_keeps_the_orbit_and_follows_sgp4_for_a_day():
+    src = parse_tle(*PROXY_TLE)
+    epoch = src.epoch_utc - np.timedelta64(86400, "s")
+    re = reepoch_tle(*PROXY_TLE, epoch)
+    new = parse_tle(re.line1, re.line2)  # checksums and layout checked there
+    s, n = src.satrec, new.satrec
+    assert new.satnum == 57192
+    assert abs(new.epoch_utc - epoch) < np.timedelta64(1, "ms")  # TLE epochs carry 1e-8 day
+    assert n.no_kozai == pytest.approx(s.no_kozai, rel=1e-9)  # semi-major axis preserved
+    assert (n.ecco, n.inclo) == pytest.approx((s.ecco, s.inclo), abs=1e-7)
+    assert math.degrees(n.nodeo) == pytest.approx(math.degrees(s.nodeo) - re.rates.raan_deg_day, abs=1e-4)
+    # SGP4 of the original one day back vs the re-epoched elements at their epoch: drag and J4 only
+    r_new, _ = propagate_teme(new, np.array([new.epoch_utc]))
+    r_old, _ = propagate_teme(src, np.array([new.epoch_utc]))
+    assert np.linalg.norm(r_new - r_old) < 2.0  # km
+
+
+def test_j2_rates_match_sgp4_secular_rates():
+    s = parse_tle(*PROXY_TLE).satrec
+    r = j2_secular_rates(s.no_kozai, s.ecco, s.inclo)
+    per_day = 1440.0 * 180.0 / math.pi
+    # SGP4's rates add J4 and second-order J2 terms: agreement to 1 % is the physics, not a tolerance game
+    assert r.raan_deg_day == pytest.approx(s.nodedot * per_day, rel=1e-2)
+    assert r.argp_deg_day == pytest.approx(s.argpdot * per_day, rel=1e-2)
+    assert r.mean_anomaly_deg_day == pytest.approx(s.mdot * per_day, rel=1e-6)
+    assert r.raan_deg_day == pytest.approx(0.9856, abs=0.01)  # sun-synchronous
+
+
+def test_reepoch_far_back_has_a_valid_tle_near_the_arc():
+    res = simulate(CLEAN.replace(run={"start": "2023-09-30T10:00:00Z", "duration_s": 60.0}))
+    assert res.tle.satnum == 57192
+    assert abs(res.tle.epoch_utc - parse_utc("2023-09-30T09:00:00Z")) < np.timedelta64(1, "ms")
+    assert "re-epoched by J2 secular rates" in res.case["orbit"]["tle_note"]
+    assert "not Avion-Kaluga-650's own elements" in res.case["orbit"]["tle_note"]
+
+
+# --------------------------------------------------------------------------- the readings
+
+
+def test_readings_recomputed_from_the_files_leave_exactly_the_noise(tmp_path):
+    spec = CLEAN.replace(bias_drift={"enabled": True}, dipole={"enabled": True})  # both enter truth.csv
+    res = simulate(spec, tmp_path)
+    tel = read_telemetry(tmp_path / "telemetry.csv")
+    truth = read_truth(tmp_path / "truth.csv", epoch0=res.epoch0)
+    case = load_case(tmp_path / "case.toml")
+    env = environment_at(case.tle, res.epoch0, truth.t_s)
+    model = dyn.reading(truth.q, env.b_gcrf_nT, tel.onehot(), case.truth["k"], truth.bias_nT)
+    residual = tel.value - model
+    np.testing.assert_allclose(residual, res.noise, rtol=0, atol=1e-9 * np.abs(tel.value).max())
+    assert np.std(res.noise) == pytest.approx(1.0, rel=0.15)
+    assert np.ptp(truth.bias_nT[:, 0]) > 1.0  # the drift is really there
+
+
+def test_field_error_reaches_the_readings_with_its_rms():
+    spec = CLEAN.replace(field_error={"enabled": True, "rms_nT": 30.0})
+    res = simulate(spec)
+    env = environment_at(res.tle, res.epoch0, res.t_true_s)
+    db = res.b_true_gcrf_nT - env.b_gcrf_nT
+    assert res.stats["field_error_nT_rms"] == pytest.approx(30.0, rel=1e-9)
+    assert np.sqrt(np.mean(np.sum(db ** 2, axis=1))) == pytest.approx(30.0, rel=0.02)
+    clean = simulate(CLEAN)
+    assert np.abs(res.value_clean - clean.value_clean).max() > 0.3  # ~k x 30 nT
+
+
+def test_outliers_and_rounding():
+    res = simulate(CLEAN.replace(sensor={"outlier_fraction": 0.01, "outlier_sigma": 200.0, "round_to_counts": True}))
+    assert np.count_nonzero(res.outlier) == 3
+    assert np.all(res.value == np.rint(res.value))
+    assert np.abs(res.value - (res.value_clean + res.noise + res.outlier)).max() <= 0.5
+
+
+def test_round_robin_pattern_and_gaps():
+    spec = CLEAN.replace(sensor={"gap_spans_s": ((100.0, 130.0),), "gap_count": 2, "gap_length_s": 20.0,
+                                 "first_axis": "y"})
+    res = simulate(spec)
+    t = res.t_s
+    assert np.all(t == np.round(t))  # 1 Hz stamps on whole seconds
+    np.testing.assert_array_equal(res.axis, (1 + t.astype(int)) % 3)  # y, z, x, ... through the gaps
+    assert not np.any((t >= 100.0) & (t < 130.0))
+    dropped = 300 - len(t)
+    assert 30 < dropped <= 70
+    assert len(res.stats["gaps_s"]) == 3
+
+
+def test_all_axes_sampling():
+    res = simulate(CLEAN.replace(run={"duration_s": 10.0}, sensor={"sampling": "all-axes", "rate_hz": 0.5}))
+    assert len(res.t_s) == 15
+    np.testing.assert_array_equal(res.axis, np.tile([0, 1, 2], 5))
+    np.testing.assert_allclose(res.t_s[:6], [0.0, 0.001, 0.002, 2.0, 2.001, 2.002])
+
+
+def test_jitter_moves_the_true_instant_and_the_reading_with_it():
+    res = simulate(CLEAN.replace(sensor={"jitter_s": 0.05}))
+    dt = res.t_true_s - res.t_s
+    assert np.std(dt) == pytest.approx(0.05, rel=0.15)
+    # the clean reading minus the model at the recorded stamp ~ dy/dt * (t_true - t_rec)
+    env = environment_at(res.tle, res.epoch0, res.t_s)
+    oh = res.onehot
+    bias = res.bias_nT
+    k = res.spec.sensor.k
+    y_rec = dyn.reading(res.q, env.b_gcrf_nT, oh, k, bias)
+    y_next = dyn.reading(np.roll(res.q, -1, 0), np.roll(env.b_gcrf_nT, -1, 0), oh, k, bias)
+    y_prev = dyn.reading(np.roll(res.q, 1, 0), np.roll(env.b_gcrf_nT, 1, 0), oh, k, bias)
+    dydt = (y_next - y_prev) / 2.0
+    inner = slice(1, -1)
+    moved = (res.value_clean - y_rec)[inner]
+    predicted = (dydt * dt)[inner]
+    assert np.corrcoef(moved, predicted)[0, 1] > 0.99
+    assert np.abs(moved - predicted).max() < 0.05 * np.abs(predicted).max() + 1e-3
+
+
+# --------------------------------------------------------------------------- the integrator
+
+
+def test_torque_free_motion_conserves_energy_and_momentum():
+    spec = CLEAN.replace(run={"duration_s": 3600.0}, initial={"omega_deg_s": (1.0, -0.8, 2.0)},
+                         dynamics={"gravity_gradient": False})
+    res = simulate(spec)
+    inertia = dyn.Inertia(np.array([0.119, 0.084, 0.050]))
+    x = res.x
+    e = dyn.energy_J(x, inertia)
+    h = dyn.angular_momentum_gcrf(x, inertia)
+    assert np.abs(e / e[0] - 1.0).max() < 1e-9
+    assert np.linalg.norm(h - h[0], axis=1).max() / np.linalg.norm(h[0]) < 1e-9
+    assert np.ptp(x[:, 4]) > 0.1 * np.abs(x[:, 4]).max()  # ω really moves in body axes (not trivial)
+
+
+def test_casadi_and_numpy_right_hand_sides_agree():
+    spec = Spec().replace(run={"duration_s": 120.0})
+    a = simulate(spec)
+    b = simulate(spec.replace(dynamics={"rhs": "numpy"}))
+    assert att.error_angle_rad(a.q, b.q).max() < 1e-7
+
+
+# --------------------------------------------------------------------------- determinism and the files
+
+
+def _bytes(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
+    spec = Spec().replace(run={"duration_s": 120.0}, spacecraft={"detector_axis_body": (0.0, 0.0, 1.0)},
+                          sensor={"gap_count": 1, "gap_length_s": 10.0, "jitter_s": 0.01, "outlier_fraction": 0.02},
+                          flare={"enabled": True, "peak_utc": "2024-02-22T22:26:00Z"})
+    simulate(spec, tmp_path / "a")
+    simulate(spec, tmp_path / "b")
+    simulate(spec.replace(run={"seed": 2}), tmp_path / "c")
+    a, b, c = _bytes(tmp_path / "a"), _bytes(tmp_path / "b"), _bytes(tmp_path / "c")
+    assert set(a) == {"case.toml", "telemetry.csv", "truth.csv", "counts.csv"}
+    assert a == b
+    assert all(a[name] != c[name] for name in a)
+    case = load_case(tmp_path / "a")
+    assert case.counts_path.name == "counts.csv"
+    assert case.sigma == pytest.approx(math.sqrt(1.0 + 1.0 / 12.0))
+    assert a["counts.csv"].startswith(b"time_utc,counts\n")
+
+
+def test_shipped_short_case_regenerates_bit_for_bit(tmp_path):
+    folder = CASES / "avion-2023-09-30"
+    simulate_spec(folder / "spec.toml", tmp_path)
+    for name in ("case.toml", "telemetry.csv", "truth.csv"):
+        assert (tmp_path / name).read_bytes() == (folder / name).read_bytes(), name
+
+
+def test_shipped_short_case_carries_the_published_truth():
+    case = load_case(CASES / "avion-2023-09-30")
+    assert case.truth["k"] == 0.0431
+    assert case.truth["bias_nT"] == [-12463.0, -9492.0, -10948.0]
+    q = np.array([0.453, -0.648, 0.117, -0.602])
+    np.testing.assert_allclose(case.truth["q0"], q / np.linalg.norm(q), rtol=1e-12)
+    tel = read_telemetry(case.telemetry_path)
+    assert len(tel) == 900 and tel.counts_per_axis() == (300, 300, 300)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["avion-2024-02-22-flare", "avion-24h"])
+def test_shipped_long_cases_regenerate_bit_for_bit(tmp_path, name):
+    folder = CASES / name
+    simulate_spec(folder / "spec.toml", tmp_path)
+    for p in folder.iterdir():
+        if p.name != "spec.toml":
+            assert (tmp_path / p.name).read_bytes() == p.read_bytes(), p.name
+
+
+# --------------------------------------------------------------------------- spec validation
+
+
+def _spec_error(tmp_path, text: str) -> str:
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    with pytest.raises(CaseError) as info:
+        load_spec(path)
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith(str(path))
+    return msg
+
+
+def test_spec_unknown_key_suggests(tmp_path):
+    msg = _spec_error(tmp_path, 'name = "x"\n[sensor]\nnoise_sigm = 1.0\n')
+    assert "noise_sigm" in msg and "did you mean 'noise_sigma'" in msg and ":3:" in msg
+
+
+def test_spec_unknown_table_suggests(tmp_path):
+    msg = _spec_error(tmp_path, '[sensr]\nk = 0.04\n')
+    assert "did you mean 'sensor'" in msg
+
+
+def test_spec_wrong_types(tmp_path):
+    assert "rate_hz" in _spec_error(tmp_path, '[sensor]\nrate_hz = "1 Hz"\n')
+    assert "expected true or false" in _spec_error(tmp_path, '[dipole]\nenabled = 1\n')
+    assert "round-robin" in _spec_error(tmp_path, '[sensor]\nsampling = "round robin"\n')
+    assert "start" in _spec_error(tmp_path, 'start = "yesterday"\n')
+    assert "detector_axis_body" in _spec_error(tmp_path, '[flare]\nenabled = true\n')
+
+
+def test_spec_defaults_and_seed_override(tmp_path):
+    path = tmp_path / "spec.toml"
+    path.write_text('name = "x"\nseed = 5\nstart = 2024-02-22T22:25:00Z\nduration_s = 30\n')
+    spec = load_spec(path)
+    assert spec.run.seed == 5 and spec.run.start == "2024-02-22T22:25:00Z"
+    assert spec.dipole.enabled and spec.field_error.enabled  # a default spec is a realistic case
+    res = simulate_spec(path, None, seed=7)
+    assert res.spec.run.seed == 7 and res.case["truth"]["seed"] == 7
