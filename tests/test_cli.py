@@ -1,0 +1,147 @@
+"""The command line: one-line errors with exit codes, never a traceback; check and settings work."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from smoother import cli
+
+# The TLE of tests/test_case.py (made with sgp4.exporter; epoch 2024-02-22T12:00Z).
+TLE1 = "1 99999U 23001A   24053.50000000  .00000000  00000-0  28000-3 0  9993"
+TLE2 = "2 99999  97.5000  45.0000 0012000  90.0000 120.0000 15.20000000 12340"
+
+CASE = f'''name = "cli-case"
+telemetry = "telemetry.csv"
+
+[orbit]
+tle = ["{TLE1}", "{TLE2}"]
+
+[spacecraft]
+inertia_kg_m2 = [0.119, 0.084, 0.050]
+'''
+
+
+def telemetry(n: int = 120, gap_after: int = 60, gap_s: int = 30) -> str:
+    rows = []
+    for i in range(n):
+        t = i + (gap_s if i >= gap_after else 0)
+        rows.append(f"2024-02-22T22:{25 + t // 60:02d}:{t % 60:02d}.000Z,{'xyz'[i % 3]},{i}\n")
+    return "time_utc,axis,value\n" + "".join(rows)
+
+
+def make_case(tmp_path: Path, text: str = CASE) -> Path:
+    (tmp_path / "telemetry.csv").write_text(telemetry())
+    p = tmp_path / "case.toml"
+    p.write_text(text)
+    return p
+
+
+def test_settings_prints_every_table_and_key(capsys):
+    from smoother.settings import TABLES, describe
+
+    assert cli.main(["settings"]) == 0
+    out = capsys.readouterr().out
+    for name, cls in TABLES.items():
+        assert f"[{name}]" in out
+        for key, default, doc in describe(cls):
+            assert f"{key} = " in out and doc in out
+    assert 'dipole = "auto"' in out and "shooting_interval_s = 20.0" in out
+
+
+def test_the_settings_reference_is_valid_toml():
+    import tomllib
+
+    from smoother.case import settings_from_table
+    from smoother.settings import TABLES
+
+    data = tomllib.loads(cli.settings_reference())
+    for name, cls in TABLES.items():
+        assert settings_from_table(cls, data[name], "ref.toml") == cls()
+
+
+def test_check_prints_a_summary(tmp_path, capsys):
+    p = make_case(tmp_path)
+    assert cli.main(["check", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "cli-case" in out
+    assert "2024-02-22T22:25:00.000Z .. 2024-02-22T22:27:29.000Z" in out
+    assert "x 40, y 40, z 40" in out
+    assert "1 longer than 1.5 x the median, longest 31.0 s" in out
+    assert "TLE epoch  2024-02-22T12:00:00.000Z" in out and "0.43 days from the arc" in out
+    b = out.split("|B| model")[1].split()
+    assert 15_000 < float(b[0]) <= float(b[2]) < 65_000  # nT, a low Earth orbit
+
+
+def bad_case_error(tmp_path, capsys, text: str, argv_head=("check",)) -> tuple[int, str]:
+    p = make_case(tmp_path, text)
+    code = cli.main([*argv_head, str(p)])
+    err = capsys.readouterr().err
+    assert err.startswith("smoother: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    return code, err
+
+
+def test_bad_case_gives_one_line_and_exit_code_2(tmp_path, capsys):
+    text = CASE + "\n[smoother]\nshooting_intervl_s = 20\n"
+    code, err = bad_case_error(tmp_path, capsys, text)
+    assert code == 2
+    assert f"{tmp_path / 'case.toml'}:11: unknown key 'shooting_intervl_s' in [smoother]" in err
+    assert "did you mean 'shooting_interval_s'?" in err
+
+
+def test_toml_syntax_error_through_the_cli(tmp_path, capsys):
+    code, err = bad_case_error(tmp_path, capsys, CASE.replace('name = "cli-case"', 'name = "cli-case'))
+    assert code == 2 and "case.toml:1: TOML syntax error" in err
+
+
+def test_run_on_a_bad_case_fails_before_estimating(tmp_path, capsys):
+    # `run` loads the case itself in smoother.pipeline; here only its argument handling is checked
+    code = cli.main(["run", str(tmp_path / "missing.toml"), "--method", "nonsense"])
+    assert code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_missing_case_file(tmp_path, capsys):
+    assert cli.main(["check", str(tmp_path / "nope.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"smoother: error: {tmp_path / 'nope.toml'}: case file not found\n"
+
+
+def test_keyboard_interrupt_is_one_line(monkeypatch, capsys, tmp_path):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_check", interrupted)
+    assert cli.main(["check", str(tmp_path / "x.toml")]) == 130
+    assert capsys.readouterr().err == "smoother: interrupted\n"
+
+
+def test_usage_errors_and_version(capsys):
+    assert cli.main([]) == 2
+    assert cli.main(["--version"]) == 0
+    assert "smoother 0.1.0" in capsys.readouterr().out
+
+
+def test_python_m_smoother_prints_no_traceback(tmp_path):
+    p = make_case(tmp_path, CASE.replace("[0.119, 0.084, 0.050]", "[0.1, 0.1, 0.3]"))
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-m", "smoother", "check", str(p)], capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert r.returncode == 2
+    assert r.stdout == ""
+    assert "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1
+    assert r.stderr.startswith(f"smoother: error: {p}:8: 'inertia_kg_m2' in [spacecraft]")
+    assert "triangle inequality" in r.stderr
+
+
+@pytest.mark.parametrize("command", [["simulate", "spec.toml", "--out", "x"], ["run", "case.toml"],
+                                     ["report", "case"], ["sweep", "sweep.toml"]])
+def test_other_commands_parse(command):
+    args = cli.build_parser().parse_args(command)
+    assert callable(args.func)
