@@ -51,13 +51,16 @@ class SmootherSettings:
 class SeedSettings:
     """Table ``[seed]``: the differential-evolution global search that seeds the smoother."""
 
-    subarc_s: float = _f(300.0, "length of the sub-arc the search fits, s", minimum=0.0, exclusive_minimum=True)
+    subarc_s: float = _f(60.0, "length of the first sub-arc, searched by DE over attitude and rate, s",
+                         minimum=0.0, exclusive_minimum=True)
+    polish_arc_s: float = _f(300.0, "sub-arc grown by doubling from subarc_s while the best candidates are "
+                             "polished (Levenberg-Marquardt, dipole freed), s", minimum=0.0, exclusive_minimum=True)
     max_rate_deg_s: float = _f(5.0, "bound on each rate component searched, deg/s", minimum=0.0,
                                exclusive_minimum=True)
     max_dipole_Am2: float = _f(0.2, "bound on each dipole component searched, A m^2 (0: no dipole)", minimum=0.0)
-    population: int = _f(60, "DE population size", minimum=5)
-    generations: int = _f(150, "DE generation limit", minimum=1)
-    restarts: int = _f(2, "independent DE runs; the best is kept", minimum=1)
+    population: int = _f(240, "DE population size (all evaluated at once)", minimum=10)
+    generations: int = _f(60, "DE generation limit", minimum=1)
+    candidates: int = _f(16, "best distinct DE candidates carried into the polish", minimum=1)
     seed: int = _f(1, "random seed of the search (deterministic)")
     step_s: float = _f(2.0, "integration step of the search's propagation, s", minimum=0.0,
                        exclusive_minimum=True)

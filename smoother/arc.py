@@ -1,0 +1,90 @@
+"""One arc of telemetry with the environment the estimators need at its times.
+
+An `Arc` is what every estimator consumes: the readings of one span and the
+model field and position at each reading time (GCRF), plus a callable that
+gives the environment at any other time of the span (integrator sub-steps
+across gaps).  Conventions: see `smoother.attitude`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Arc:
+    """Readings and environment of one span.
+
+    Shapes: N readings.
+    - ``t_s`` (N,) seconds since ``epoch0`` (UTC datetime64), sorted, non-decreasing
+    - ``axis`` (N,) int 0/1/2: the body axis sampled
+    - ``y`` (N,) raw reading, sensor units
+    - ``b_gcrf_nT`` (N, 3) model (IGRF) field at the readings
+    - ``r_gcrf_km`` (N, 3) position at the readings
+    - ``env_at(t_s) -> (b_gcrf_nT (M,3), r_gcrf_km (M,3))`` the same at any times of the span
+    - ``sigma`` 1-sigma reading noise (sensor units) if the case gives it, else None
+    """
+
+    epoch0: np.datetime64
+    t_s: np.ndarray
+    axis: np.ndarray
+    y: np.ndarray
+    b_gcrf_nT: np.ndarray
+    r_gcrf_km: np.ndarray
+    env_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = field(repr=False, compare=False)
+    sigma: float | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0]) if self.n else 0.0
+
+    def onehot(self) -> np.ndarray:
+        """(N, 3) selector of the sampled axis."""
+        return np.eye(3)[self.axis]
+
+    def slice(self, start_s: float, stop_s: float) -> "Arc":
+        """The readings with ``start_s <= t_s <= stop_s`` (same epoch0)."""
+        keep = (self.t_s >= start_s) & (self.t_s <= stop_s)
+        return replace(self, t_s=self.t_s[keep], axis=self.axis[keep], y=self.y[keep],
+                       b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep])
+
+    def mask(self, keep: np.ndarray) -> "Arc":
+        """The readings where ``keep`` is true (held-out validation, outlier removal)."""
+        return replace(self, t_s=self.t_s[keep], axis=self.axis[keep], y=self.y[keep],
+                       b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep])
+
+
+def noise_sigma_from_data(arc: Arc) -> float:
+    """Estimate the reading noise (sensor units) from the data's own high-frequency part.
+
+    Per axis, the fourth difference of consecutive same-axis readings removes a
+    smooth signal (its residual grows as (ω Δt)^4, below 0.1 count for rates
+    under ~3 deg/s at 3-s spacing) and multiplies white noise variance by 70.
+    A median-absolute-deviation estimate keeps outliers and gaps from inflating it.
+    """
+    sig = []
+    for a in range(3):
+        sel = arc.axis == a
+        t, y = arc.t_s[sel], arc.y[sel]
+        if len(y) < 10:
+            continue
+        d4 = np.diff(y, 4)
+        # drop differences spanning gaps (non-uniform spacing breaks the cancellation)
+        dt = np.diff(t)
+        med = np.median(dt)
+        ok = np.all(np.abs(np.lib.stride_tricks.sliding_window_view(dt, 4) - med) < 0.5 * med + 1e-9, axis=1)
+        d4 = d4[ok]
+        if len(d4) < 5:
+            continue
+        sig.append(1.4826 * np.median(np.abs(d4)) / np.sqrt(70.0))
+    if not sig:
+        return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
+    # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
+    return float(max(np.sqrt(np.mean(np.square(sig))), 0.05))

@@ -1,0 +1,134 @@
+"""One run of one method on one case: read, estimate, write (what ``smoother run`` does).
+
+Reads the case and its telemetry, builds the `Arc` (IGRF field and position
+at every reading), runs the chosen method and writes ``attitude.csv``,
+``params.json`` and ``attitude.aem`` (interface.md), plus ``pointing.csv`` when
+the case names a detector axis.  A method whose result is not trusted still
+writes ``params.json`` with its status, but no attitude files, and the run
+exits non-zero (`SolverError`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .arc import Arc
+from .errors import SmootherError, SolverError
+
+METHODS = ("smoother", "ekf", "ekf-rts", "de-batch")
+
+
+def build_arc(case, telemetry=None) -> Arc:
+    """The arc of a case: its telemetry with the model field and position at each reading."""
+    from .environment import environment_at
+
+    tel = telemetry if telemetry is not None else case.load_telemetry()
+    # the environment on a regular grid covering the arc, then splined: exact at the
+    # grid, far below a nT in between (see docs/design/environment.md)
+    t_s = tel.t_s
+    span = float(t_s[-1] - t_s[0]) if len(t_s) else 0.0
+    grid = np.linspace(t_s[0], t_s[-1], max(4, int(np.ceil(span / 10.0)) + 1))
+    env = environment_at(case.tle, tel.epoch0, grid)
+
+    def env_at(t):
+        e = env.interpolate(np.asarray(t, dtype=float))
+        return e.b_gcrf_nT, e.r_gcrf_km
+
+    b, r = env_at(t_s)
+    return Arc(epoch0=tel.epoch0, t_s=np.asarray(t_s, float), axis=np.asarray(tel.axis, int),
+               y=np.asarray(tel.value, float), b_gcrf_nT=b, r_gcrf_km=r, env_at=env_at, sigma=case.sigma)
+
+
+def _progress_printer(stream=sys.stderr):
+    def show(*args):
+        if len(args) == 3:
+            stage, n, cost = args
+            if stage == "de" and n % 10 == 0:
+                print(f"  seed: DE generation {n}, best cost {cost:.4g}", file=stream, flush=True)
+            elif stage == "polish":
+                print(f"  seed: polished on the first {n} s, best cost {cost:.4g}", file=stream, flush=True)
+        elif len(args) == 1 and isinstance(args[0], dict):
+            s = args[0]
+            print(f"  smoother: {s['length_s']:.0f} s solved, {s['status']}, {s['iterations']} iterations, "
+                  f"chi2/n {s['chi2']:.3g}", file=stream, flush=True)
+    return show
+
+
+def estimate(case, arc: Arc, method: str, progress=None):
+    """Run one method on an arc; returns its `Estimate`."""
+    from .dynamics import Inertia
+
+    inertia = Inertia(case.inertia_kg_m2)
+    s = case.settings
+    if method == "smoother":
+        from .smoother import smooth
+
+        w = s["windows"]
+        if arc.duration_s > w.length_s + w.overlap_s:
+            try:
+                from .windows import smooth_windows
+            except ImportError:
+                raise SmootherError(f"{case.path}: the arc is {arc.duration_s:.0f} s long, more than one window "
+                                    f"([windows] length_s = {w.length_s:g} s); the sliding-window smoother is "
+                                    f"not available in this version: set [arc] to a shorter span") from None
+            return smooth_windows(arc, inertia, s["smoother"], s["seed"], w, progress=progress)
+        return smooth(arc, inertia, s["smoother"], s["seed"], progress=progress)
+    if method in ("ekf", "ekf-rts"):
+        from . import ekf
+        from .seed import search
+
+        es = s["ekf"]
+        seed_result = search(arc, inertia, s["seed"], progress=progress) if es.init == "seed" else None
+        if es.scale == "smoother":
+            from .smoother import smooth
+
+            k = smooth(arc, inertia, s["smoother"], s["seed"], progress=progress).k
+            k_source = "smoother"
+        else:
+            k = ekf.calibrate_scale(arc)[0]
+            k_source = "attitude-independent calibration"
+        est = ekf.run_ekf(arc, inertia, es, k, seed=seed_result, rts=method == "ekf-rts", progress=progress)
+        est.stats["k_source"] = k_source
+        return est
+    if method == "de-batch":
+        from .seed import de_batch
+
+        return de_batch(arc, inertia, s["seed"], progress=progress)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = False, quiet: bool = False):
+    """``smoother run``: estimate and write the outputs; raises SolverError when not trusted."""
+    from .case import load_case
+    from .outputs import aem_object_id, write_aem, write_attitude_csv, write_params_json
+
+    t0 = time.perf_counter()
+    case = load_case(case_path)
+    out = Path(out_dir) if out_dir is not None else case.folder / "out" / method
+    out.mkdir(parents=True, exist_ok=True)
+    arc = build_arc(case)
+    progress = None if quiet else _progress_printer()
+    if not quiet:
+        print(f"smoother: {case.name}: {arc.n} readings over {arc.duration_s:.0f} s, method {method}",
+              file=sys.stderr, flush=True)
+    est = estimate(case, arc, method, progress=progress)
+    est.stats["total_wall_s"] = time.perf_counter() - t0
+    extra = {"case": case.name}
+    write_params_json(out / "params.json", est, extra)
+    if not est.success:
+        raise SolverError(f"{case.path}: {method} did not produce a trusted result: {est.status} "
+                          f"(details in {out / 'params.json'})", status=est.status)
+    write_attitude_csv(out / "attitude.csv", est)
+    write_aem(out / "attitude.aem", est, object_name=case.name, object_id=aem_object_id(case.tle_line1))
+    if case.detector_axis_body is not None:
+        from .pointing import pointing, write_pointing_csv
+
+        write_pointing_csv(out / "pointing.csv", pointing(case, est))
+    if not quiet:
+        print(f"smoother: wrote {out} ({est.status}, residual RMS {est.residual_rms:.3g}, "
+              f"{est.stats['total_wall_s']:.1f} s)", file=sys.stderr)
+    return est

@@ -1,0 +1,696 @@
+"""The batch smoother of one arc: a multiple-shooting NLP in CasADi, solved by IPOPT.
+
+Unknowns (all scaled to order one, see `_Scales`):
+
+- node states ``x_j = (q_j, ω_j)`` every ``shooting_interval_s`` (q free in
+  norm: the continuity constraints carry it from the first node, which alone
+  gets ``|q_0| = 1``; the readings and gravity gradient normalise q inside);
+- the scale ``k`` and the offsets ``c = k ΔB`` (sensor units) at bias knots;
+- the residual dipole at dipole knots (none, constant, or piecewise linear);
+- optionally a constant process-noise torque per interval with a Gaussian prior.
+
+Each shooting interval is cut into ``S`` slots: one per reading inside it (a
+step to the reading's time), extra steps so that none is longer than
+``max_step_s``, a last step to the next node, and zero-length padding so all
+intervals have the same shape.  One RK4 step per slot (`dynamics.rk4_step`);
+the readings are `dynamics.reading`.  With every slot's data a parameter, the
+NLP depends only on ``(M, S, knots)`` and is built once per shape and reused
+(across continuation stages, windows and sweeps: `_SOLVERS`).
+
+Objective: ½‖E‖² with E the stacked residuals: readings ``(y − ŷ)/σ`` through a
+pseudo-Huber square-root kernel when ``robust = huber``, the dipole and bias
+random-walk priors between knots, and the torque prior.  The Hessian is
+Gauss-Newton (``JᵀJ``) by default, exact on request.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from . import attitude as att
+from . import dynamics as dyn
+from .arc import Arc
+from .settings import SmootherSettings
+
+W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
+C_SCALE = 100.0            # offsets k·ΔB in units of 100 sensor units
+M_SCALE_AM2 = 0.01         # dipole unknowns in units of 0.01 A m^2
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Slot layout of an arc: M intervals of S slots.
+
+    ``node_t_s`` (M+1,); ``dt_s`` (M, S) slot step lengths; ``slot_t_s`` (M, S)
+    slot end times; ``reading`` (M, S) index of the reading at each slot or -1.
+    """
+
+    node_t_s: np.ndarray
+    dt_s: np.ndarray
+    slot_t_s: np.ndarray
+    reading: np.ndarray
+
+    @property
+    def M(self) -> int:
+        return self.dt_s.shape[0]
+
+    @property
+    def S(self) -> int:
+        return self.dt_s.shape[1]
+
+
+def make_layout(t_s: np.ndarray, interval_s: float, max_step_s: float, t_start_s: float | None = None,
+                t_stop_s: float | None = None) -> Layout:
+    """Cut the span of the reading times ``t_s`` into shooting intervals and slots."""
+    t0 = float(t_s[0] if t_start_s is None else t_start_s)
+    t1 = float(t_s[-1] if t_stop_s is None else t_stop_s)
+    M = max(1, int(np.ceil((t1 - t0) / interval_s - 1e-9)))
+    nodes = t0 + (t1 - t0) * np.arange(M + 1) / M
+    which = np.clip(np.searchsorted(nodes, t_s, side="right") - 1, 0, M - 1)
+    rows_dt, rows_t, rows_r = [], [], []
+    for j in range(M):
+        idx = np.nonzero(which == j)[0]
+        dts, ts, rs = [], [], []
+        t_prev = nodes[j]
+        for target, r in list(zip(t_s[idx], idx)) + [(nodes[j + 1], -1)]:
+            gap = target - t_prev
+            n_sub = max(1, int(np.ceil(gap / max_step_s - 1e-9)))
+            for s in range(1, n_sub + 1):
+                dts.append(gap / n_sub)
+                ts.append(t_prev + gap * s / n_sub)
+                rs.append(r if s == n_sub else -1)
+            t_prev = target
+        rows_dt.append(dts), rows_t.append(ts), rows_r.append(rs)
+    S = max(len(r) for r in rows_dt)
+    dt = np.zeros((M, S))
+    st = np.zeros((M, S))
+    rd = -np.ones((M, S), dtype=int)
+    for j in range(M):
+        n = len(rows_dt[j])
+        dt[j, :n], st[j, :n], rd[j, :n] = rows_dt[j], rows_t[j], rows_r[j]
+        st[j, n:] = nodes[j + 1]
+    return Layout(node_t_s=nodes, dt_s=dt, slot_t_s=st, reading=rd)
+
+
+def knot_times(t0_s: float, t1_s: float, spacing_s: float) -> np.ndarray:
+    """Knots spanning [t0, t1] no more than ``spacing_s`` apart (at least two)."""
+    n = max(1, int(np.ceil((t1_s - t0_s) / spacing_s - 1e-9)))
+    return t0_s + (t1_s - t0_s) * np.arange(n + 1) / n
+
+
+def hat_weights(t_s: np.ndarray, knots_s: np.ndarray) -> np.ndarray:
+    """Linear-interpolation weights (len(t), len(knots)) of piecewise-linear functions."""
+    W = np.zeros((len(t_s), len(knots_s)))
+    if len(knots_s) == 1:
+        W[:] = 1.0
+        return W
+    j = np.clip(np.searchsorted(knots_s, t_s, side="right") - 1, 0, len(knots_s) - 2)
+    f = np.clip((t_s - knots_s[j]) / (knots_s[j + 1] - knots_s[j]), 0.0, 1.0)
+    W[np.arange(len(t_s)), j] = 1.0 - f
+    W[np.arange(len(t_s)), j + 1] = f
+    return W
+
+
+@dataclass(frozen=True)
+class Model:
+    """The parameter models of one solve: which knots exist, and the priors."""
+
+    dipole: str                 # none | constant | linear
+    dipole_knots_s: np.ndarray  # (nm,)
+    bias_knots_s: np.ndarray    # (nc,)
+    torque: bool
+
+
+def _pseudo_huber_root(r, delta):
+    """Square-root kernel: ½ e² = δ² (sqrt(1 + (r/δ)²) − 1), sign of r kept (Triggs et al. 2000)."""
+    rho = delta * delta * (ca.sqrt(1 + (r / delta) ** 2) - 1)
+    return ca.sign(r) * ca.sqrt(2 * rho + 1e-300)
+
+
+@dataclass
+class _Problem:
+    """One built NLP (a shape) with its solver and helper functions."""
+
+    solver: ca.Function
+    n_w: int
+    n_g: int
+    index: dict
+    residual_fn: ca.Function
+    slots_fn: ca.Function
+    jac_e_fn: ca.Function
+    jac_g_fn: ca.Function
+    jac_xs_fn: ca.Function
+    pnames: list
+    pshapes: list
+    cost_history: list = field(default_factory=list)
+    build_s: float = 0.0
+
+
+_SOLVERS: dict = {}
+
+
+def _interval_function(inertia: dyn.Inertia, S: int) -> ca.Function:
+    """One shooting interval: S RK4 slots from x0, readings residuals at each slot.
+
+    Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, dt (S),
+    b (3, S+1) nT, r (3, S+1) km, onehot (3, S), y (S), w (S) reading weight 0/1.
+    Outputs: x_end (7), e (S) raw residuals (y − ŷ)·w, xs (7, S) slot states.
+    """
+    x0 = ca.SX.sym("x0", 7)
+    m = ca.SX.sym("m", 3)
+    tau = ca.SX.sym("tau", 3)
+    k = ca.SX.sym("k")
+    c = ca.SX.sym("c", 3)
+    dt = ca.SX.sym("dt", S)
+    b = ca.SX.sym("b", 3, S + 1)
+    r = ca.SX.sym("r", 3, S + 1)
+    oh = ca.SX.sym("oh", 3, S)
+    y = ca.SX.sym("y", S)
+    w = ca.SX.sym("w", S)
+    x = x0
+    es, xs = [], []
+    for s in range(S):
+        x = dyn.rk4_step(x, dt[s], m, b[:, s], b[:, s + 1], r[:, s], r[:, s + 1], tau, inertia)
+        yhat = dyn.reading(x[:4], b[:, s + 1], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
+        es.append(w[s] * (y[s] - yhat))
+        xs.append(x)
+    return ca.Function("interval", [x0, m, tau, k, c, dt, b, r, oh, y, w],
+                       [x, ca.vertcat(*es), ca.horzcat(*xs)])
+
+
+def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
+           dipole_on: bool) -> _Problem:
+    """Build the NLP of one shape; everything data-dependent is a parameter."""
+    t0 = time.perf_counter()
+    F = _interval_function(inertia, S).map(M)
+    opti_w = []
+    X = ca.MX.sym("X", 7, M + 1)
+    ks = ca.MX.sym("k_s")
+    C = ca.MX.sym("C", 3, nc)
+    Md = ca.MX.sym("Md", 3, nm) if dipole_on else ca.MX(3, 0)
+    Tq = ca.MX.sym("T", 3, M) if torque else ca.MX(3, 0)
+    parts = [ca.vec(X), ks, ca.vec(C)] + ([ca.vec(Md)] if dipole_on else []) + ([ca.vec(Tq)] if torque else [])
+    wvec = ca.vertcat(*parts)
+    # parameters
+    P = {
+        "dt": ca.MX.sym("dt", S, M), "b": ca.MX.sym("b", 3, (S + 1) * M), "r": ca.MX.sym("r", 3, (S + 1) * M),
+        "oh": ca.MX.sym("oh", 3, S * M), "y": ca.MX.sym("y", S, M), "w": ca.MX.sym("w", S, M),
+        "Wc": ca.MX.sym("Wc", M, nc), "Wm": ca.MX.sym("Wm", M, max(nm, 1)),
+        "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
+        "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
+        "prior_tau": ca.MX.sym("prior_tau"),
+        # arrival cost (windows): prior mean and sqrt-information of x0 and of (k, c0, m0)
+        "x0_mean": ca.MX.sym("x0_mean", 7), "x0_sqrt_info": ca.MX.sym("x0_sqrt_info", 7, 7),
+        "p0_mean": ca.MX.sym("p0_mean", 7), "p0_sqrt_info": ca.MX.sym("p0_sqrt_info", 7, 7),
+    }
+    pvec = ca.vertcat(*[ca.vec(v) for v in P.values()])
+    k = P["k_ref"] * ks
+    w_unscale = ca.diag(ca.DM([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S]))
+    Xphys = ca.mtimes(w_unscale, X)
+    c_int = C_SCALE * ca.mtimes(C, P["Wc"].T)                       # (3, M)
+    m_int = M_SCALE_AM2 * ca.mtimes(Md, P["Wm"].T) if dipole_on else ca.MX.zeros(3, M)
+    tau_int = Tq * P["prior_tau"] if torque else ca.MX.zeros(3, M)
+    k_row = ca.repmat(k, 1, M)
+    x_end, e_raw, xs = F(Xphys[:, :M], m_int, tau_int, k_row, c_int, P["dt"],
+                         P["b"], P["r"], P["oh"], P["y"], P["w"])
+    r_norm = ca.vec(e_raw) / P["sigma"]
+    e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
+    e_terms = [e_read]
+    if nc > 1:
+        e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
+    if dipole_on and nm > 1:
+        e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))
+    if torque:
+        e_terms.append(ca.vec(Tq))
+    e_terms.append(ca.mtimes(P["x0_sqrt_info"], Xphys[:, 0] - P["x0_mean"]))
+    p0 = ca.vertcat(k, c_int[:, 0], m_int[:, 0])
+    e_terms.append(ca.mtimes(P["p0_sqrt_info"], p0 - P["p0_mean"]))
+    E = ca.vertcat(*e_terms)
+    f = 0.5 * ca.sumsqr(E)
+    g_cont = ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:])
+    g_norm = ca.sumsqr(X[:4, 0]) - 1.0
+    g = ca.vertcat(g_cont, g_norm)
+    nlp = {"x": wvec, "p": pvec, "f": f, "g": g}
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
+            "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
+            "ipopt.linear_solver": "mumps", "error_on_fail": False}
+    if settings.hessian == "gauss-newton":
+        J = ca.jacobian(E, wvec)
+        sig = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", g.shape[0])
+        H = ca.triu(sig * ca.mtimes(J.T, J))
+        opts["hess_lag"] = ca.Function("nlp_hess_l", [wvec, pvec, sig, lam_g], [H],
+                                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    history: list = []
+    solver = ca.nlpsol("smoother", "ipopt", nlp, opts)
+    index = {}
+    o = 0
+    for name, size in [("X", 7 * (M + 1)), ("k", 1), ("C", 3 * nc), ("Md", 3 * nm if dipole_on else 0),
+                       ("T", 3 * M if torque else 0)]:
+        index[name] = slice(o, o + size)
+        o += size
+    prob = _Problem(
+        solver=solver, n_w=int(wvec.shape[0]), n_g=int(g.shape[0]), index=index,
+        residual_fn=ca.Function("residual", [wvec, pvec], [ca.vec(e_raw), E]),
+        slots_fn=ca.Function("slots", [wvec, pvec], [xs]),
+        jac_e_fn=ca.Function("jac_e", [wvec, pvec], [ca.jacobian(E, wvec)]),
+        jac_g_fn=ca.Function("jac_g", [wvec, pvec], [ca.jacobian(g, wvec)]),
+        jac_xs_fn=ca.Function("jac_xs", [wvec, pvec], [ca.jacobian(ca.vec(xs), wvec)]),
+        pnames=list(P.keys()), pshapes=[P[n].shape for n in P],
+        cost_history=history,
+    )
+    prob.build_s = time.perf_counter() - t0
+    return prob
+
+
+def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: SmootherSettings) -> _Problem:
+    """The built NLP of this shape, from the cache or newly built."""
+    dipole_on = model.dipole != "none"
+    nm = len(model.dipole_knots_s) if dipole_on else 0
+    key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
+           settings.robust, settings.hessian, settings.max_iter, dipole_on)
+    if key not in _SOLVERS:
+        _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
+                               settings, dipole_on)
+    return _SOLVERS[key]
+
+
+@dataclass
+class Prior:
+    """Arrival cost of a window: Gaussian priors on the first state and on (k, c(t0), m(t0)).
+
+    ``x0_mean`` (7,) physical units; ``x0_sqrt_info`` (7, 7) an upper factor of
+    the information; ``p0_mean`` (7,) = (k, c (3) sensor units, m (3) A m²);
+    ``p0_sqrt_info`` (7, 7).  Zero information switches a prior off.
+    """
+
+    x0_mean: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    x0_sqrt_info: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))
+    p0_mean: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    p0_sqrt_info: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))
+
+
+@dataclass
+class Initial:
+    """A starting point: states at the node times (M+1, 7), k, c (3) offsets, dipole knots (nm, 3)."""
+
+    x_nodes: np.ndarray
+    k: float
+    c_knots: np.ndarray
+    m_knots: np.ndarray
+
+
+@dataclass
+class Solution:
+    """Raw result of one NLP solve, in physical units.
+
+    ``x_nodes`` (M+1, 7); ``k``; ``c_knots`` (nc, 3) offsets k·ΔB (sensor
+    units); ``m_knots`` (nm, 3) A m²; ``tau`` (M, 3) N m; ``x_slots`` (M, S, 7);
+    ``e_raw`` (M, S) raw residuals at the slots; ``cov`` (n_w, n_w) covariance of
+    the scaled unknowns; ``chi2`` per reading; timings and IPOPT status.
+    """
+
+    layout: Layout
+    model: Model
+    x_nodes: np.ndarray
+    k: float
+    c_knots: np.ndarray
+    m_knots: np.ndarray
+    tau: np.ndarray
+    x_slots: np.ndarray
+    e_raw: np.ndarray
+    status: str
+    success: bool
+    iterations: int
+    chi2: float
+    cost: float
+    build_s: float
+    solve_s: float
+    w_opt: np.ndarray
+    p_val: np.ndarray
+    problem: _Problem = field(repr=False)
+
+
+def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
+                sigma: float, k_ref: float, prior: Prior) -> np.ndarray:
+    """Fill the NLP's parameter vector from the arc's data (order of `_build`'s P)."""
+    M, S = layout.M, layout.S
+    bound_t = np.concatenate([layout.node_t_s[:M, None], layout.slot_t_s], axis=1)   # (M, S+1)
+    b, r = arc.env_at(bound_t.ravel())
+    b = b.reshape(M, S + 1, 3)
+    r = r.reshape(M, S + 1, 3)
+    has = layout.reading >= 0
+    ridx = layout.reading[has]
+    b[:, 1:][has] = arc.b_gcrf_nT[ridx]
+    r[:, 1:][has] = arc.r_gcrf_km[ridx]
+    oh = np.zeros((M, S, 3))
+    oh[has] = arc.onehot()[ridx]
+    y = np.zeros((M, S))
+    y[has] = arc.y[ridx]
+    w = has.astype(float)
+    mid = 0.5 * (layout.node_t_s[:-1] + layout.node_t_s[1:])
+    Wc = hat_weights(mid, model.bias_knots_s)
+    Wm = hat_weights(mid, model.dipole_knots_s) if model.dipole != "none" else np.zeros((M, 1))
+    dkc = np.diff(model.bias_knots_s)
+    prior_c = settings.bias_rate_sigma_nT_per_s * k_ref * np.sqrt(np.maximum(dkc, 1e-9)) if len(dkc) else np.zeros(0)
+    dkm = np.diff(model.dipole_knots_s) if model.dipole == "linear" else np.zeros(0)
+    prior_m = settings.dipole_rate_sigma_Am2_per_s * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
+    if model.dipole != "none" and len(model.dipole_knots_s) > 1 and len(prior_m) == 0:
+        prior_m = np.full(len(model.dipole_knots_s) - 1, 1.0)
+    tau_sigma = settings.torque_noise_Nm
+    vals = {
+        "dt": layout.dt_s.T, "b": b.reshape(-1, 3).T, "r": r.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
+        "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
+        "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
+        "x0_mean": prior.x0_mean, "x0_sqrt_info": prior.x0_sqrt_info,
+        "p0_mean": prior.p0_mean, "p0_sqrt_info": prior.p0_sqrt_info,
+    }
+    return np.concatenate([np.asarray(vals[n], dtype=float).ravel(order="F") for n in prob.pnames])
+
+
+def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> np.ndarray:
+    """Initial guess in the scaled decision vector."""
+    w0 = np.zeros(prob.n_w)
+    xn = np.array(init.x_nodes, dtype=float)
+    xn[:, 4:] /= W_SCALE_RAD_S
+    w0[prob.index["X"]] = xn.ravel()
+    w0[prob.index["k"]] = init.k / k_ref
+    w0[prob.index["C"]] = (np.asarray(init.c_knots) / C_SCALE).ravel()
+    if model.dipole != "none":
+        w0[prob.index["Md"]] = (np.asarray(init.m_knots) / M_SCALE_AM2).ravel()
+    return w0
+
+
+def solve(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, model: Model, init: Initial,
+          sigma: float, prior: Prior | None = None, layout: Layout | None = None) -> Solution:
+    """Solve the NLP of one arc from ``init`` (states at the layout's nodes)."""
+    layout = layout or make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+    prob = get_problem(inertia, layout, model, settings)
+    k_ref = float(init.k)
+    prior = prior or Prior()
+    p = _parameters(prob, arc, layout, model, settings, sigma, k_ref, prior)
+    w0 = _pack(prob, init, k_ref, model, layout.M)
+    lbx = -np.inf * np.ones(prob.n_w)
+    ubx = np.inf * np.ones(prob.n_w)
+    lbx[prob.index["k"]] = 1e-3
+    t0 = time.perf_counter()
+    sol = prob.solver(x0=w0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
+    solve_s = time.perf_counter() - t0
+    stats = prob.solver.stats()
+    w = np.array(sol["x"]).ravel()
+    return _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s)
+
+
+def _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s) -> Solution:
+    M, S = layout.M, layout.S
+    xn = w[prob.index["X"]].reshape(M + 1, 7).copy()
+    xn[:, 4:] *= W_SCALE_RAD_S
+    k = float(w[prob.index["k"]][0] * k_ref)
+    c = w[prob.index["C"]].reshape(-1, 3) * C_SCALE
+    m = w[prob.index["Md"]].reshape(-1, 3) * M_SCALE_AM2 if model.dipole != "none" else np.zeros((1, 3))
+    tau = w[prob.index["T"]].reshape(M, 3) if model.torque else np.zeros((M, 3))
+    e_raw, E = prob.residual_fn(w, p)
+    e_raw = np.array(e_raw).ravel().reshape(M, S)
+    xs = np.array(prob.slots_fn(w, p)).reshape(7, M, S).transpose(1, 2, 0)
+    n = int(np.sum(layout.reading >= 0))
+    chi2 = float(np.sum((e_raw / sigma) ** 2) / max(n, 1))
+    return Solution(layout=layout, model=model, x_nodes=xn, k=k, c_knots=c, m_knots=m, tau=tau * 1.0,
+                    x_slots=xs, e_raw=e_raw, status=stats.get("return_status", "unknown"),
+                    success=bool(stats.get("success", False)), iterations=int(stats.get("iter_count", -1)),
+                    chi2=chi2, cost=float(0.5 * np.sum(np.square(np.array(E)))), build_s=prob.build_s,
+                    solve_s=solve_s, w_opt=w, p_val=p, problem=prob)
+
+
+def _theta_map(q: np.ndarray) -> np.ndarray:
+    """Linear map (..., 3, 4) from a quaternion perturbation dq to the attitude error θ = 2 vec(dq ⊗ q*)."""
+    qn = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    cols = [2.0 * np.asarray(att.multiply(np.broadcast_to(np.eye(4)[i], qn.shape), att.conjugate(qn)))[..., :3]
+            for i in range(4)]
+    return np.stack(cols, axis=-1) / np.linalg.norm(q, axis=-1)[..., None, None]
+
+
+def covariance(sol: Solution) -> np.ndarray:
+    """Covariance (n_w, n_w) of the scaled unknowns from the Gauss-Newton information and the constraints.
+
+    The top-left block of inv([[JᵀJ, Gᵀ], [G, 0]]) (Bard 1974, constrained
+    least squares), with J the Jacobian of the stacked residuals E and G that
+    of the continuity and norm constraints.  The readings' σ is already inside E.
+    """
+    prob = sol.problem
+    J = sp.csc_matrix(prob.jac_e_fn(sol.w_opt, sol.p_val).sparse())
+    G = sp.csc_matrix(prob.jac_g_fn(sol.w_opt, sol.p_val).sparse())
+    H = (J.T @ J).tocsc()
+    n, m = H.shape[0], G.shape[0]
+    K = sp.bmat([[H, G.T], [G, None]], format="csc")
+    rhs = np.zeros((n + m, n))
+    rhs[:n] = np.eye(n)
+    import scipy.sparse.linalg as spla
+    lu = spla.splu(K)
+    return lu.solve(rhs)[:n]
+
+
+def slot_covariances(sol: Solution, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Attitude-error covariance (R, 3, 3) rad² and rate sigma (R, 3) rad/s at the reading slots.
+
+    R readings in layout order (the order of ``sol.layout.reading[reading >= 0]``).
+    """
+    prob = sol.problem
+    Jx = sp.csr_matrix(prob.jac_xs_fn(sol.w_opt, sol.p_val).sparse())     # (7 M S, n_w)
+    M, S = sol.layout.M, sol.layout.S
+    has = (sol.layout.reading >= 0).ravel()
+    slots = np.nonzero(has)[0]
+    xs = sol.x_slots.reshape(M * S, 7)
+    out_att = np.empty((len(slots), 3, 3))
+    out_w = np.empty((len(slots), 3))
+    T = _theta_map(xs[slots, :4])
+    chunk = 256
+    for a in range(0, len(slots), chunk):
+        sl = slots[a:a + chunk]
+        rows = (sl[:, None] * 7 + np.arange(7)[None, :]).ravel()           # xs is vec'd column-major: (7, M S)
+        Js = Jx[rows].toarray().reshape(len(sl), 7, -1)
+        Jq = np.einsum("rij,rjn->rin", T[a:a + chunk], Js[:, :4])
+        JqC = Jq @ cov
+        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", JqC, Jq)
+        Jw = Js[:, 4:] * 1.0
+        out_w[a:a + chunk] = np.sqrt(np.maximum(np.einsum("rin,nm,rim->ri", Jw, cov, Jw), 0.0))
+    return out_att, out_w
+
+
+def propagate_nodes(x_start: np.ndarray, t_start_s: float, node_t_s: np.ndarray, arc: Arc, m_body_Am2: np.ndarray,
+                    inertia: dyn.Inertia, max_step_s: float) -> np.ndarray:
+    """States at ``node_t_s`` by RK4 from ``x_start`` at ``t_start_s`` (initial guesses of new nodes)."""
+    from .seed import Propagation
+
+    grid = [t_start_s]
+    for t in node_t_s:
+        n = max(1, int(np.ceil((t - grid[-1]) / max_step_s - 1e-9)))
+        grid.extend(grid[-1] + (t - grid[-1]) * np.arange(1, n + 1) / n)
+    grid = np.array(grid)
+    b, r = arc.env_at(grid)
+    from .seed import propagate
+    prop = Propagation(t_s=grid, left=np.zeros(0, int), frac=np.zeros(0), b_gcrf_nT=b, r_gcrf_km=r)
+    states = propagate(np.asarray(x_start)[None], prop, np.asarray(m_body_Am2)[None], inertia)[:, 0]
+    return states[np.searchsorted(grid, node_t_s - 1e-9)]
+
+
+def choose_model(settings: SmootherSettings, duration_s: float, dipole: str | None = None) -> str:
+    """The dipole model to fit: the case's choice, or for ``auto`` by the arc's length.
+
+    A piecewise-linear dipole needs at least two knot spacings of data;
+    shorter arcs get a constant dipole.
+    """
+    d = dipole or settings.dipole
+    if d == "auto":
+        return "linear" if duration_s >= 2 * settings.dipole_knot_s else "constant"
+    return d
+
+
+def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str) -> Model:
+    """Knots of the dipole and bias models over [t0, t1]."""
+    dk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if dipole == "linear" else np.array([t0_s])
+    bk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if settings.bias == "linear" else np.array([t0_s])
+    return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.torque_noise_Nm > 0)
+
+
+def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    return hat_weights(np.atleast_1d(t_s), knots_s) @ values
+
+
+def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, start: "Initial",
+                 t_start_s: float, covered_s: float, sigma: float, dipole: str,
+                 prior: Prior | None = None, progress=None) -> tuple[Solution, list[dict]]:
+    """Solve on arcs growing from ``covered_s`` by doubling until the whole arc, each from the last.
+
+    ``start`` holds the state at ``t_start_s`` (one node) and constant k, c, m.
+    Returns the final solution and a record per stage.
+    """
+    stages = []
+    L = max(covered_s, settings.shooting_interval_s)
+    full = arc.t_s[-1] - t_start_s
+    lengths = []
+    while True:
+        L = min(2 * L, full)
+        lengths.append(L)
+        if L >= full:
+            break
+    x_start = start.x_nodes[0]
+    k, c, m = start.k, start.c_knots[0], start.m_knots[0]
+    prev: Solution | None = None
+    for i, L in enumerate(lengths):
+        sub = arc.slice(t_start_s, t_start_s + L)
+        last = i == len(lengths) - 1
+        model = make_model(settings, t_start_s, sub.t_s[-1], dipole if last else
+                           ("constant" if dipole != "none" else "none"))
+        layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
+        if prev is None:
+            xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)
+        else:
+            old_t = prev.layout.node_t_s
+            inside = layout.node_t_s <= old_t[-1] + 1e-9
+            xn = np.empty((layout.M + 1, 7))
+            # earlier nodes: from the previous solution's slot states (nearest time)
+            all_t = np.concatenate([old_t[:1], prev.layout.slot_t_s.ravel()])
+            all_x = np.concatenate([prev.x_nodes[:1], prev.x_slots.reshape(-1, 7)])
+            idx = np.clip(np.searchsorted(all_t, layout.node_t_s[inside] - 1e-9), 0, len(all_t) - 1)
+            xn[inside] = all_x[idx]
+            m_end = _values_at(prev.model.dipole_knots_s, prev.m_knots, old_t[-1:])[0] \
+                if prev.model.dipole != "none" else np.zeros(3)
+            if np.any(~inside):
+                xn[~inside] = propagate_nodes(prev.x_slots[-1, -1], old_t[-1], layout.node_t_s[~inside], arc,
+                                              m_end, inertia, settings.max_step_s)
+            k = prev.k
+        if prev is None:
+            c_k = np.repeat(np.atleast_2d(c), len(model.bias_knots_s), axis=0)
+            m_k = np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0)
+        else:
+            c_k = _values_at(prev.model.bias_knots_s, prev.c_knots, model.bias_knots_s)
+            m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s)
+                   if prev.model.dipole != "none" else np.zeros((len(model.dipole_knots_s), 3)))
+        init = Initial(x_nodes=xn, k=k, c_knots=c_k, m_knots=m_k)
+        sol = solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+        stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
+                       "chi2": sol.chi2, "build_s": sol.build_s, "solve_s": sol.solve_s})
+        if progress is not None:
+            progress(stages[-1])
+        prev = sol
+    return prev, stages
+
+
+def robust_chi2(e_raw: np.ndarray, sigma: float, clip: float = 5.0) -> float:
+    """Chi-square per reading with each term clipped at ``clip²``, so a few outliers cannot fail a good fit."""
+    r2 = (np.asarray(e_raw) / sigma) ** 2
+    return float(np.mean(np.minimum(r2, clip * clip)))
+
+
+def _param_series(knots_s, values, cov_block, constant) -> "ParameterSeries":
+    from .results import ParameterSeries
+
+    sig = np.sqrt(np.maximum(np.diag(cov_block), 0.0)).reshape(-1, 3)
+    return ParameterSeries(t_s=np.asarray(knots_s, float), value=np.asarray(values, float), sigma=sig,
+                           constant=constant)
+
+
+def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> "Estimate":
+    """Turn a solution into an `Estimate` at every reading of the arc, with covariances."""
+    from .results import Estimate
+
+    cov = covariance(sol)
+    cov_att, sig_w = slot_covariances(sol, cov)
+    has = sol.layout.reading >= 0
+    ridx = sol.layout.reading[has]
+    order = np.argsort(ridx)
+    ridx = ridx[order]
+    xs = sol.x_slots[has][order]
+    q = xs[:, :4] / np.linalg.norm(xs[:, :4], axis=1, keepdims=True)
+    e = sol.e_raw[has][order]
+    ix = sol.problem.index
+    kref = float(sol.k / sol.w_opt[ix["k"]][0])
+    ik = ix["k"].start
+    ic = np.arange(ix["C"].start, ix["C"].stop)
+    sigma_k = float(np.sqrt(max(cov[ik, ik], 0.0)) * kref)
+    # ΔB = c / k at each knot: delta method on the (k, c) block (scaled: k = kref ks, c = C_SCALE C)
+    nc = len(sol.model.bias_knots_s)
+    bias = sol.c_knots / sol.k
+    sig_b = np.zeros_like(bias)
+    for j in range(nc):
+        for a in range(3):
+            i = ic[3 * j + a]
+            g = np.zeros(cov.shape[0])
+            g[i] = C_SCALE / sol.k
+            g[ik] = -sol.c_knots[j, a] * kref / sol.k ** 2
+            sig_b[j, a] = np.sqrt(max(g @ cov @ g, 0.0))
+    from .results import ParameterSeries
+
+    bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
+    if sol.model.dipole != "none":
+        im = ix["Md"]
+        dip = _param_series(sol.model.dipole_knots_s, sol.m_knots,
+                            cov[im, im] * M_SCALE_AM2 ** 2, sol.model.dipole == "constant")
+    else:
+        dip = ParameterSeries(t_s=np.array([arc.t_s[0]]), value=np.zeros((1, 3)), sigma=np.zeros((1, 3)))
+    return Estimate(method=method, epoch0=arc.epoch0, t_s=arc.t_s[ridx], q=att.continuous_sign(q),
+                    omega_body_rad_s=xs[:, 4:], cov_att_rad2=cov_att[order], sigma_omega_rad_s=sig_w[order],
+                    k=sol.k, sigma_k=sigma_k, bias_nT=bias_series, dipole_Am2=dip, residual=e, sigma_meas=sigma,
+                    status=sol.status, success=sol.success, stats=stats)
+
+
+def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> "Estimate":
+    """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
+
+    A solve is accepted only when its robust chi-square per reading is below
+    ``chi2_accept`` (IPOPT can report success at a wrong minimum); otherwise
+    the next polished seed candidate is tried, up to ``max_reseeds`` times.
+    The returned Estimate has ``success = False`` when none was accepted.
+    """
+    from . import seed as seedmod
+    from .arc import noise_sigma_from_data
+
+    t_all = time.perf_counter()
+    sigma = arc.sigma if arc.sigma is not None else noise_sigma_from_data(arc)
+    sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+    dipole = choose_model(settings, arc.duration_s)
+    events, attempts = [], []
+    best = None
+    for attempt in range(settings.max_reseeds + 1):
+        cand = sd if attempt == 0 else seedmod.seed_from_candidate(
+            sd.candidates[attempt], arc, inertia, sd.covered_s, seed_settings.step_s)
+        start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
+        sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
+                                   dipole, progress=progress)
+        chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+        attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
+                         "status": sol.status, "stages": stages})
+        if best is None or chi2r < best[1]:
+            best = (sol, chi2r)
+        if chi2r <= settings.chi2_accept:
+            break
+        events.append(f"solve from seed candidate {attempt} not accepted: robust chi2/n = {chi2r:.3g} > "
+                      f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
+        if attempt + 1 >= len(sd.candidates):
+            break
+    sol, chi2r = best
+    accepted = chi2r <= settings.chi2_accept
+    n = int(np.sum(sol.layout.reading >= 0))
+    stats = {
+        "sigma_meas_source": "case" if arc.sigma is not None else "estimated from the data's fourth differences",
+        "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r, "n_readings": n,
+        "seed": {"wall_s": sd.wall_s, "evaluations": sd.evaluations, "rms": sd.rms, "covered_s": sd.covered_s,
+                 "cost_history": sd.history},
+        "attempts": attempts, "events": events, "iterations": sol.iterations,
+        "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
+        "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
+        "accepted": accepted,
+    }
+    status = sol.status if accepted else f"rejected ({sol.status}, robust chi2/n = {chi2r:.3g})"
+    est = to_estimate(sol, arc, sigma, "smoother", stats)
+    est.success = bool(accepted and sol.success)
+    est.status = status
+    est.stats["wall_s"] = time.perf_counter() - t_all
+    post = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
+    est.stats["sigma_post_fit"] = post
+    return est
