@@ -1,0 +1,36 @@
+"""Tests of smoother.calibration: the attitude-independent scale and offsets."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from smoother.calibration import calibrate_scale, clean_axis
+from smoother.simulator import simulate
+from test_ekf import CLEAN, arc_from_simulation
+
+K_TRUE = 0.0431
+
+
+def test_scale_recovered_within_its_sigma_on_a_model_consistent_arc():
+    sim = simulate(CLEAN.replace(run={"duration_s": 1800.0}))
+    cal = calibrate_scale(arc_from_simulation(sim))
+    k, sigma_k, bias = cal                      # unpacks as the brief's triple
+    assert abs(k - K_TRUE) < 3.0 * sigma_k, (k, sigma_k)
+    assert sigma_k < 1e-3 * K_TRUE              # 30 min of a ~40 % varying |B|: better than 0.1 %
+    assert np.all(np.abs(bias - sim.bias_nT[0]) < 3.0 * cal.sigma_bias_nT + 1.0)
+    assert cal.n_outliers <= 3                  # Gaussian noise: a 6-sigma test should drop almost nothing
+
+
+def test_outliers_do_not_move_the_scale():
+    spec = CLEAN.replace(run={"duration_s": 1800.0}, sensor={"outlier_fraction": 0.005, "outlier_sigma": 200.0})
+    sim = simulate(spec)
+    cal = calibrate_scale(arc_from_simulation(sim))
+    assert abs(cal.k - K_TRUE) < 3.0 * cal.sigma_k + 1e-5
+
+
+def test_clean_axis_drops_an_isolated_spike_only():
+    t = np.arange(200) * 3.0
+    y = 1000.0 * np.sin(2 * np.pi * t / 240.0) + np.random.default_rng(1).standard_normal(200)
+    y[50] += 100.0
+    keep = clean_axis(t, y, 1.0)
+    assert not keep[50] and keep.sum() == 199
