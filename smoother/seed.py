@@ -162,8 +162,10 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
        short enough that the dipole torque has not yet acted much and the
        cost's local minima in rate are wide apart.
     2. The best ``candidates`` distinct members are polished together by
-       batched Levenberg-Marquardt with the dipole freed (9-D), on sub-arcs
-       doubling up to ``polish_arc_s``; the worse half is dropped at each step.
+       batched Levenberg-Marquardt with the dipole freed (9-D) on the same
+       sub-arc, and returned best first.  Growing the arc is left to the
+       multiple-shooting solver (`smoother.continuation`): single shooting
+       lost the basin when the arc was doubled, multiple shooting did not.
     """
     t_start = time.perf_counter()
     t0 = arc.t_s[0]
@@ -203,21 +205,14 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
         if len(keep) >= settings.candidates:
             break
     z = np.concatenate([pop[keep], np.zeros((len(keep), 3))], axis=1)
-    L = settings.subarc_s
-    while True:
-        part = arc.slice(t0, t0 + L)
-        pr = step_grid(part, settings.step_s)
-        z, c = polish(z, part, pr, inertia, iterations=15)
-        z[:, 6:9] = np.clip(z[:, 6:9], -settings.max_dipole_Am2, settings.max_dipole_Am2)
-        n_eval += 16 * len(z) * 11
-        order = np.argsort(c)
-        if progress is not None:
-            progress("polish", int(L), float(c[order[0]]))
-        if L >= settings.polish_arc_s or part.t_s[-1] >= arc.t_s[-1]:
-            z, c = z[order], c[order]
-            break
-        z = z[order][: max(2, len(z) // 2)]
-        L = min(2 * L, settings.polish_arc_s)
+    z, c = polish(z, sub, prop, inertia, iterations=20)
+    z[:, 6:9] = np.clip(z[:, 6:9], -settings.max_dipole_Am2, settings.max_dipole_Am2)
+    n_eval += 21 * len(z) * 10
+    order = np.argsort(c)
+    z, c = z[order], c[order]
+    if progress is not None:
+        progress("polish", int(settings.subarc_s), float(c[0]))
+    part, pr, L = sub, prop, settings.subarc_s
     x0, m = decode(z[0])
     states = propagate(x0[None], pr, m[None], inertia)
     k, cc, rss = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
@@ -279,3 +274,80 @@ def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, ite
         if np.all(lam > 1e8):
             break
     return z, cost
+
+
+def de_batch(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
+             generations: int | None = None):
+    """The published batch method: DE over ξ = [Λ(t0), ω(t0), k, ΔB] on the whole arc.
+
+    Cost ``Φ(ξ) = Σ_i (y_i − k((A(Λ(t_i)) B_i)[axis_i] + ΔB[axis_i]))²`` with the
+    motion under gravity gradient only (no dipole), as in the seed talk.  Here Λ
+    is searched as a rotation vector, k in log10 over [1e-3, 1] sensor units per
+    nT and ΔB over ±60,000 nT per axis.  Uncertainty: the Gauss-Newton
+    covariance of ξ from a finite-difference Jacobian at the optimum, scaled
+    by the residual variance, mapped to the attitude at every reading.
+    """
+    from .results import Estimate, ParameterSeries
+
+    t_start = time.perf_counter()
+    prop = step_grid(arc, settings.step_s)
+    onehot = arc.onehot()
+    bounds = [(-np.pi, np.pi)] * 3 + [(-settings.max_rate_deg_s, settings.max_rate_deg_s)] * 3 \
+        + [(-3.0, 0.0)] + [(-60000.0, 60000.0)] * 3
+
+    def model(z: np.ndarray):
+        z = np.atleast_2d(z)
+        x0, _ = decode(np.concatenate([z[:, :6], np.zeros((len(z), 3))], axis=1))
+        states = propagate(x0, prop, np.zeros((len(z), 3)), inertia)
+        b = body_field_at_readings(states, prop, arc)
+        k = 10.0 ** z[:, 6]
+        return k[:, None] * (b + z[:, 7:10] @ onehot.T), states
+
+    history: list[float] = []
+
+    def cost(zt):
+        yhat, _ = model(zt.T)
+        return np.sum((arc.y[None] - yhat) ** 2, axis=1)
+
+    def callback(intermediate_result):
+        history.append(float(intermediate_result.fun))
+        if progress is not None:
+            progress("de", len(history), float(intermediate_result.fun))
+
+    res = differential_evolution(cost, bounds, popsize=max(1, settings.population // len(bounds)),
+                                 maxiter=generations or 4 * settings.generations, tol=1e-10,
+                                 mutation=(0.5, 1.0), recombination=0.9, seed=settings.seed, vectorized=True,
+                                 updating="deferred", polish=False, init="sobol", callback=callback)
+    z = res.x
+    yhat, states = model(z)
+    r = arc.y - yhat[0]
+    # Gauss-Newton covariance of ξ by forward differences
+    h = np.array([1e-5] * 3 + [1e-4] * 3 + [1e-6] + [1e-2] * 3)
+    zp = z[None] + np.diag(h)
+    yp, sp_ = model(zp)
+    Jr = (yp - yhat) / h[:, None]                                    # (10, N)
+    s2 = float(np.sum(r * r) / max(arc.n - 10, 1))
+    cov = s2 * np.linalg.pinv(Jr @ Jr.T)
+    q0 = quaternions_at_readings(states, prop)[:, 0]
+    dq = (quaternions_at_readings(sp_, prop) - q0[:, None, :]) / h[None, :, None]   # (N, 10, 4)
+    dtheta = 2.0 * np.stack([np.asarray(att.multiply(dq[:, i], att.conjugate(q0)))[:, :3]
+                             for i in range(10)], axis=-1)          # (N, 3, 10)
+    cov_att = dtheta @ cov @ np.swapaxes(dtheta, 1, 2)
+    # rates at the readings: linear between boundary states
+    st = states[:, 0]
+    wr = st[prop.left, 4:] * (1 - prop.frac[:, None]) + st[prop.left + 1, 4:] * prop.frac[:, None]
+    k = float(10.0 ** z[6])
+    sig_k = float(k * np.log(10.0) * np.sqrt(cov[6, 6]))
+    sig_b = np.sqrt(np.diag(cov)[7:10])
+    zero = np.zeros((1, 3))
+    return Estimate(
+        method="de-batch", epoch0=arc.epoch0, t_s=arc.t_s.copy(), q=att.continuous_sign(q0),
+        omega_body_rad_s=wr, cov_att_rad2=cov_att, sigma_omega_rad_s=np.full((arc.n, 3), np.nan),
+        k=k, sigma_k=sig_k,
+        bias_nT=ParameterSeries(t_s=arc.t_s[:1], value=z[None, 7:10], sigma=sig_b[None]),
+        dipole_Am2=ParameterSeries(t_s=arc.t_s[:1], value=zero, sigma=zero),
+        residual=r, sigma_meas=float(np.sqrt(s2)), status="de_finished", success=True,
+        stats={"wall_s": time.perf_counter() - t_start, "generations": len(history), "cost_history": history,
+               "evaluations": int(res.nfev), "cost": float(res.fun),
+               "note": "published method: no dipole, gravity gradient only; sigma_meas is the post-fit RMS"},
+    )

@@ -41,7 +41,8 @@ class SmootherSettings:
     huber_threshold: float = _f(3.0, "Huber threshold in units of the noise sigma", minimum=0.0,
                                 exclusive_minimum=True)
     hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact", choices=("gauss-newton", "exact"))
-    max_iter: int = _f(200, "IPOPT iteration limit", minimum=1)
+    max_iter: int = _f(200, "IPOPT iteration limit of the final solve", minimum=1)
+    stage_max_iter: int = _f(60, "IPOPT iteration limit of the intermediate continuation stages", minimum=1)
     chi2_accept: float = _f(3.0, "largest accepted chi-square per reading before re-seeding", minimum=0.0,
                             exclusive_minimum=True)
     max_reseeds: int = _f(3, "re-seeds tried when a solve is not accepted", minimum=0)
@@ -51,16 +52,14 @@ class SmootherSettings:
 class SeedSettings:
     """Table ``[seed]``: the differential-evolution global search that seeds the smoother."""
 
-    subarc_s: float = _f(60.0, "length of the first sub-arc, searched by DE over attitude and rate, s",
+    subarc_s: float = _f(120.0, "length of the first sub-arc, searched by DE over attitude and rate, s",
                          minimum=0.0, exclusive_minimum=True)
-    polish_arc_s: float = _f(300.0, "sub-arc grown by doubling from subarc_s while the best candidates are "
-                             "polished (Levenberg-Marquardt, dipole freed), s", minimum=0.0, exclusive_minimum=True)
     max_rate_deg_s: float = _f(5.0, "bound on each rate component searched, deg/s", minimum=0.0,
                                exclusive_minimum=True)
     max_dipole_Am2: float = _f(0.2, "bound on each dipole component searched, A m^2 (0: no dipole)", minimum=0.0)
     population: int = _f(240, "DE population size (all evaluated at once)", minimum=10)
     generations: int = _f(60, "DE generation limit", minimum=1)
-    candidates: int = _f(16, "best distinct DE candidates carried into the polish", minimum=1)
+    candidates: int = _f(24, "best distinct DE candidates carried into the polish", minimum=1)
     seed: int = _f(1, "random seed of the search (deterministic)")
     step_s: float = _f(2.0, "integration step of the search's propagation, s", minimum=0.0,
                        exclusive_minimum=True)

@@ -25,6 +25,7 @@ Gauss-Newton (``JᵀJ``) by default, exact on request.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -505,6 +506,12 @@ def choose_model(settings: SmootherSettings, duration_s: float, dipole: str | No
     shorter arcs get a constant dipole.
     """
     d = dipole or settings.dipole
+    if d == "linear" and settings.dipole_knot_s >= duration_s:
+        from .errors import SettingsError
+
+        raise SettingsError(None, f"[smoother] dipole_knot_s = {settings.dipole_knot_s:g} s is not shorter than "
+                            f"the arc ({duration_s:.0f} s): a piecewise-linear dipole needs at least two knots "
+                            f"inside it; use dipole = \"constant\" or a shorter spacing")
     if d == "auto":
         return "linear" if duration_s >= 2 * settings.dipole_knot_s else "constant"
     return d
@@ -572,12 +579,19 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s)
                    if prev.model.dipole != "none" else np.zeros((len(model.dipole_knots_s), 3)))
         init = Initial(x_nodes=xn, k=k, c_knots=c_k, m_knots=m_k)
-        sol = solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+        st = settings if last else dataclasses.replace(settings, max_iter=min(settings.stage_max_iter,
+                                                                               settings.max_iter))
+        sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
+        chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
-                       "chi2": sol.chi2, "build_s": sol.build_s, "solve_s": sol.solve_s})
+                       "chi2": sol.chi2, "chi2_robust": chi2r, "build_s": sol.build_s, "solve_s": sol.solve_s})
         if progress is not None:
             progress(stages[-1])
         prev = sol
+        if chi2r > settings.chi2_accept and not last:
+            # a wrong basin does not get better by growing the arc: give up on this start early
+            stages[-1]["abandoned"] = True
+            break
     return prev, stages
 
 
@@ -652,13 +666,25 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
 
     t_all = time.perf_counter()
     sigma = arc.sigma if arc.sigma is not None else noise_sigma_from_data(arc)
-    sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
     dipole = choose_model(settings, arc.duration_s)
+    sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
     events, attempts = [], []
     best = None
+    tried = 0
     for attempt in range(settings.max_reseeds + 1):
-        cand = sd if attempt == 0 else seedmod.seed_from_candidate(
-            sd.candidates[attempt], arc, inertia, sd.covered_s, seed_settings.step_s)
+        if attempt == 0:
+            cand = sd
+        elif tried + 1 < len(sd.candidates):
+            tried += 1
+            cand = seedmod.seed_from_candidate(sd.candidates[tried], arc, inertia, sd.covered_s,
+                                               seed_settings.step_s)
+        else:
+            # every polished candidate tried: search again, longer sub-arc, other random stream
+            seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
+                                                subarc_s=1.5 * seed_settings.subarc_s)
+            sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+            tried = 0
+            cand = sd
         start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
         sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
                                    dipole, progress=progress)
@@ -671,8 +697,6 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
             break
         events.append(f"solve from seed candidate {attempt} not accepted: robust chi2/n = {chi2r:.3g} > "
                       f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
-        if attempt + 1 >= len(sd.candidates):
-            break
     sol, chi2r = best
     accepted = chi2r <= settings.chi2_accept
     n = int(np.sum(sol.layout.reading >= 0))

@@ -1,0 +1,159 @@
+"""The batch smoother: cost at truth, derivatives, recovery of a seeded truth, bad settings.
+
+The arcs come from the project's simulator (smoother.simulator) through the
+same path a user's case takes (case.toml -> pipeline.build_arc).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from smoother import attitude as att
+from smoother import dynamics as dyn
+from smoother import smoother as sm
+from smoother.case import load_case
+from smoother.errors import SettingsError
+from smoother.pipeline import build_arc
+from smoother.settings import SeedSettings, SmootherSettings
+from smoother.simulator import simulate_spec
+from smoother.telemetry import read_truth
+
+one_hundredth_deg = 0.01
+SPEC = """
+name = "test-short"
+seed = 7
+start = "2024-02-22T22:25:00Z"
+duration_s = {duration}
+
+[spacecraft]
+inertia_kg_m2 = [0.119, 0.084, 0.050]
+
+[initial]
+q = [0.453, -0.648, 0.117, -0.602]
+omega_deg_s = [0.46, 0.13, 0.42]
+
+[sensor]
+k = 0.0431
+bias_nT = [-12463.0, -9492.0, -10948.0]
+noise_sigma = 1.0
+round_to_counts = false
+jitter_s = 0.0
+outlier_fraction = 0.0
+
+[bias_drift]
+enabled = false
+
+[dipole]
+enabled = true
+constant_Am2 = [0.02, -0.01, 0.015]
+variation_fraction = 0.0
+panel_Am2 = 0.0
+
+[disturbance]
+enabled = false
+
+[field_error]
+enabled = false
+"""
+
+
+@pytest.fixture(scope="module")
+def short_case(tmp_path_factory):
+    """A model-consistent 10-min arc: constant dipole and bias, IGRF field, Gaussian noise of 1 count."""
+    d = tmp_path_factory.mktemp("short")
+    (d / "spec.toml").write_text(SPEC.format(duration=600.0))
+    simulate_spec(d / "spec.toml", d / "case")
+    case = load_case(d / "case" / "case.toml")
+    return case, build_arc(case), read_truth(d / "case" / "truth.csv")
+
+
+def _truth_initial(arc, truth, layout, model, k=0.0431, bias=(-12463.0, -9492.0, -10948.0),
+                   m=(0.02, -0.01, 0.015)):
+    idx = np.searchsorted(truth.t_s, layout.node_t_s - 1e-6)
+    assert np.allclose(truth.t_s[idx], layout.node_t_s), "nodes must fall on truth rows"
+    x = np.concatenate([truth.q[idx], truth.omega_body_rad_s[idx]], axis=1)
+    return sm.Initial(x_nodes=x, k=k, c_knots=k * np.array([bias] * len(model.bias_knots_s)),
+                      m_knots=np.array([m] * len(model.dipole_knots_s)))
+
+
+def test_cost_at_truth_equals_independent_residual_sum(short_case):
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 580.0)                  # 29 intervals of exactly 20 s: every node is a truth row
+    settings = SmootherSettings(robust="l2", dipole="constant")
+    layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
+    init = _truth_initial(arc, truth, layout, model)
+    p = sm._parameters(prob, arc, layout, model, settings, 1.0, init.k, sm.Prior())
+    w = sm._pack(prob, init, init.k, model, layout.M)
+    e_raw, E = (np.array(v).ravel() for v in prob.residual_fn(w, p))
+    # independent: the interface's measurement model on the truth file's attitude
+    idx = np.searchsorted(truth.t_s, arc.t_s - 1e-6)
+    b_body = att.rotate(truth.q[idx], arc.b_gcrf_nT)
+    y_model = 0.0431 * (b_body[np.arange(arc.n), arc.axis] + np.array([-12463.0, -9492.0, -10948.0])[arc.axis])
+    independent = np.sum((arc.y - y_model) ** 2)
+    nlp_sum = np.sum(E ** 2)                     # priors are off: E is the readings' (y - yhat)/sigma
+    # the NLP propagates by RK4 from the truth nodes: 1e-4 counts of difference at most
+    assert nlp_sum == pytest.approx(independent, rel=1e-5)
+    has = layout.reading >= 0
+    order = np.argsort(layout.reading[has])
+    assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
+
+
+def test_casadi_jacobian_matches_finite_differences(short_case):
+    case, arc, truth = short_case
+    settings = SmootherSettings(robust="huber", dipole="constant")
+    sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
+    layout = sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s)
+    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
+    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
+    init = _truth_initial(sub, truth, layout, model)
+    p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
+    w = sm._pack(prob, init, init.k, model, layout.M) + 1e-3 * np.random.default_rng(0).standard_normal(prob.n_w)
+    J = np.array(prob.jac_e_fn(w, p))
+    rng = np.random.default_rng(1)
+    for col in rng.choice(prob.n_w, size=12, replace=False):
+        h = 1e-6
+        wp, wm = w.copy(), w.copy()
+        wp[col] += h
+        wm[col] -= h
+        fd = (np.array(prob.residual_fn(wp, p)[1]).ravel() - np.array(prob.residual_fn(wm, p)[1]).ravel()) / (2 * h)
+        assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
+    case, arc, truth = short_case
+    settings = dataclasses.replace(SmootherSettings(), dipole="constant")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), settings, SeedSettings())
+    assert est.success, est.status
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    err_deg = np.degrees(att.error_angle_rad(est.q, truth.q[idx]))
+    assert np.sqrt(np.mean(err_deg ** 2)) < 5 * one_hundredth_deg
+    # the error is within what the covariance claims (3 sigma of the RMS angle)
+    assert np.sqrt(np.mean(err_deg ** 2)) < 3 * np.degrees(np.median(est.sigma_att_rad))
+    assert est.k == pytest.approx(0.0431, abs=4 * est.sigma_k)
+    assert np.all(np.abs(est.bias_nT.value[0] - [-12463.0, -9492.0, -10948.0]) < 4 * est.bias_nT.sigma[0] + 1.0)
+    assert est.stats["chi2_per_reading"] == pytest.approx(1.0, abs=0.2)
+
+
+def test_knot_spacing_longer_than_the_arc_is_an_error(short_case):
+    case, arc, _ = short_case
+    settings = dataclasses.replace(SmootherSettings(), dipole="linear", dipole_knot_s=5000.0)
+    with pytest.raises(SettingsError, match="dipole_knot_s"):
+        sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), settings, SeedSettings())
+
+
+@pytest.mark.parametrize("key, value", [("shooting_interval_s", 0.0), ("shooting_interval_s", -5.0),
+                                        ("max_step_s", 0.0)])
+def test_non_positive_intervals_are_one_line_errors(tmp_path, short_case, key, value):
+    case, _, _ = short_case
+    text = case.path.read_text() + f"\n[smoother]\n{key} = {value}\n"
+    bad = case.path.parent / "bad.toml"
+    bad.write_text(text)
+    with pytest.raises(SettingsError) as info:
+        load_case(bad)
+    msg = str(info.value)
+    assert key in msg and "bad.toml" in msg and "\n" not in msg
