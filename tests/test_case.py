@@ -199,7 +199,7 @@ def test_float_for_an_integer_field(tmp_path):
 def test_out_of_range_value(tmp_path):
     text = CASE + "\n[seed]\npopulation = 3\n"
     err = case_error(make_case(tmp_path, text), SettingsError)
-    assert "'population' in [seed]: expected a value >= 5, got 3" in err.problem
+    assert "'population' in [seed]: expected a value >= 10, got 3" in err.problem
     assert err.line == line_of(text, "population")
     text = CASE + "\n[smoother]\nshooting_interval_s = 0\n"
     err = case_error(make_case(tmp_path, text), SettingsError)
