@@ -31,7 +31,8 @@ class SmootherSettings:
                               exclusive_minimum=True)
     dipole_rate_sigma_Am2_per_s: float = _f(1e-4, "smoothness prior: 1-sigma change of the dipole per second "
                                             "between knots, A m^2/s", minimum=0.0, exclusive_minimum=True)
-    bias: str = _f("constant", "bias model: constant or linear (piecewise linear, knots as the dipole)",
+    bias: str = _f("linear", "bias model: constant or linear (piecewise linear with a random-walk prior, knots as "
+                   "the dipole; constant on arcs shorter than two knot spacings)",
                    choices=("constant", "linear"))
     bias_rate_sigma_nT_per_s: float = _f(0.5, "smoothness prior of a drifting bias, nT/s", minimum=0.0,
                                          exclusive_minimum=True)
@@ -43,7 +44,9 @@ class SmootherSettings:
     hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact", choices=("gauss-newton", "exact"))
     max_iter: int = _f(200, "IPOPT iteration limit of the final solve", minimum=1)
     stage_max_iter: int = _f(60, "IPOPT iteration limit of the intermediate continuation stages", minimum=1)
-    chi2_accept: float = _f(3.0, "largest accepted chi-square per reading before re-seeding", minimum=0.0,
+    chi2_accept: float = _f(10.0, "largest accepted robust chi-square per reading before re-seeding (wrong "
+                            "basins measured at 20-25, right ones at 1-3 with tens of nT of unmodelled field)",
+                            minimum=0.0,
                             exclusive_minimum=True)
     max_reseeds: int = _f(3, "re-seeds tried when a solve is not accepted", minimum=0)
 
@@ -73,9 +76,9 @@ class EkfSettings:
                    choices=("seed", "blind"))
     scale: str = _f("calibration", "where k comes from: calibration (attitude-independent) or smoother",
                     choices=("calibration", "smoother"))
-    sigma_torque_Nm: float = _f(1e-8, "disturbance-torque noise density, N m / sqrt(Hz)", minimum=0.0)
-    sigma_dipole_Am2: float = _f(1e-4, "dipole random-walk density, A m^2 / sqrt(s)", minimum=0.0)
-    sigma_bias_nT: float = _f(0.5, "bias random-walk density, nT / sqrt(s)", minimum=0.0)
+    sigma_torque_Nm: float = _f(1e-7, "disturbance-torque noise density, N m / sqrt(Hz)", minimum=0.0)
+    sigma_dipole_Am2: float = _f(3e-4, "dipole random-walk density, A m^2 / sqrt(s)", minimum=0.0)
+    sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s)", minimum=0.0)
     max_step_s: float = _f(1.0, "longest prediction step, s", minimum=0.0, exclusive_minimum=True)
 
 

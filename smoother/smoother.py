@@ -520,7 +520,9 @@ def choose_model(settings: SmootherSettings, duration_s: float, dipole: str | No
 def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str) -> Model:
     """Knots of the dipole and bias models over [t0, t1]."""
     dk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if dipole == "linear" else np.array([t0_s])
-    bk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if settings.bias == "linear" else np.array([t0_s])
+    long_enough = (t1_s - t0_s) >= 2 * settings.dipole_knot_s
+    bk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if settings.bias == "linear" and long_enough \
+        else np.array([t0_s])
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.torque_noise_Nm > 0)
 
 
@@ -710,6 +712,9 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
         "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
         "accepted": accepted,
     }
+    if accepted and chi2r > 2.0:
+        events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
+                      f"(unmodelled field, bias or dipole variation); the covariance is scaled by chi2/n")
     status = sol.status if accepted else f"rejected ({sol.status}, robust chi2/n = {chi2r:.3g})"
     est = to_estimate(sol, arc, sigma, "smoother", stats)
     est.success = bool(accepted and sol.success)
