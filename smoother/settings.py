@@ -31,7 +31,7 @@ class SmootherSettings:
                               exclusive_minimum=True)
     dipole_rate_sigma_Am2_per_s: float = _f(1e-4, "smoothness prior: 1-sigma change of the dipole per second "
                                             "between knots, A m^2/s", minimum=0.0, exclusive_minimum=True)
-    bias: str = _f("linear", "bias model: constant or linear (piecewise linear with a random-walk prior, knots as "
+    bias: str = _f("constant", "bias model: constant or linear (piecewise linear with a random-walk prior, knots as "
                    "the dipole; constant on arcs shorter than two knot spacings)",
                    choices=("constant", "linear"))
     bias_rate_sigma_nT_per_s: float = _f(0.5, "smoothness prior of a drifting bias, nT/s", minimum=0.0,
@@ -48,7 +48,8 @@ class SmootherSettings:
                             "basins measured at 20-25, right ones at 1-3 with tens of nT of unmodelled field)",
                             minimum=0.0,
                             exclusive_minimum=True)
-    max_reseeds: int = _f(3, "re-seeds tried when a solve is not accepted", minimum=0)
+    max_reseeds: int = _f(8, "re-seeds tried when a solve is not accepted (an abandoned candidate costs one "
+                          "short stage)", minimum=0)
 
 
 @dataclass(frozen=True)

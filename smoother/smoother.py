@@ -691,16 +691,23 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
         sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
                                    dipole, progress=progress)
         chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+        whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
-                         "status": sol.status, "stages": stages})
-        if best is None or chi2r < best[1]:
-            best = (sol, chi2r)
+                         "status": sol.status, "stages": stages, "whole_arc": whole})
+        # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
+        rank = (not whole, chi2r)
+        if best is None or rank < best[2]:
+            best = (sol, chi2r, rank)
+        if not whole:
+            events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
+                          f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
+            continue
         if chi2r <= settings.chi2_accept:
             break
         events.append(f"solve from seed candidate {attempt} not accepted: robust chi2/n = {chi2r:.3g} > "
                       f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
-    sol, chi2r = best
-    accepted = chi2r <= settings.chi2_accept
+    sol, chi2r, rank = best
+    accepted = chi2r <= settings.chi2_accept and not rank[0]
     n = int(np.sum(sol.layout.reading >= 0))
     stats = {
         "sigma_meas_source": "case" if arc.sigma is not None else "estimated from the data's fourth differences",
