@@ -553,8 +553,10 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
     for i, L in enumerate(lengths):
         sub = arc.slice(t_start_s, t_start_s + L)
         last = i == len(lengths) - 1
-        model = make_model(settings, t_start_s, sub.t_s[-1], dipole if last else
-                           ("constant" if dipole != "none" else "none"))
+        # the stage fits the final dipole model as soon as it holds two knot spacings: a varying
+        # dipole fitted as a constant raises chi2 enough to get the right basin abandoned
+        stage_dipole = dipole if (dipole != "linear" or L >= 2 * settings.dipole_knot_s) else "constant"
+        model = make_model(settings, t_start_s, sub.t_s[-1], stage_dipole)
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         if prev is None:
             xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)

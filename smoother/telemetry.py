@@ -21,16 +21,8 @@ import numpy as np
 
 from .errors import CaseError
 from .fileio import atomic_write, check_increasing, parse_float_columns, parse_times_column, read_csv_rows
-from .times import add_seconds, format_utc, parse_utc
+from .times import add_seconds, format_utc, parse_utc, seconds_since  # noqa: F401 (re-exported)
 
-
-def seconds_since(t: np.ndarray, epoch0: np.datetime64) -> np.ndarray:
-    """Seconds from ``epoch0`` to ``t``, correctly rounded (whole seconds come out exact).
-
-    Like `smoother.times.seconds_since` but dividing by 1e9 instead of
-    multiplying by 1e-9, so that a file's times read back bit for bit.
-    """
-    return (np.asarray(t, "datetime64[ns]") - np.datetime64(epoch0, "ns")).astype(np.int64) / 1e9
 
 #: Axis labels in files, in index order (0, 1, 2 = body x, y, z).
 AXES = ("x", "y", "z")

@@ -58,8 +58,12 @@ def format_utc(t: np.datetime64 | np.ndarray) -> str | np.ndarray:
 
 
 def seconds_since(t: np.ndarray, epoch0: np.datetime64) -> np.ndarray:
-    """Seconds (float) from ``epoch0`` to each UTC instant in ``t``."""
-    return (np.asarray(t, "datetime64[ns]") - np.datetime64(epoch0, "ns")).astype(np.int64) * 1e-9
+    """Seconds (float) from ``epoch0`` to each UTC instant in ``t``, correctly rounded.
+
+    Dividing the nanoseconds by 1e9 (rather than multiplying by 1e-9) makes
+    whole seconds exact, so a file's times read back bit for bit.
+    """
+    return (np.asarray(t, "datetime64[ns]") - np.datetime64(epoch0, "ns")).astype(np.int64) / 1e9
 
 
 def add_seconds(epoch0: np.datetime64, t_s: np.ndarray) -> np.ndarray:
