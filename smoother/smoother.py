@@ -32,10 +32,12 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from . import attitude as att
 from . import dynamics as dyn
 from .arc import Arc
+from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings
 
 W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
@@ -189,7 +191,6 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     """Build the NLP of one shape; everything data-dependent is a parameter."""
     t0 = time.perf_counter()
     F = _interval_function(inertia, S).map(M)
-    opti_w = []
     X = ca.MX.sym("X", 7, M + 1)
     ks = ca.MX.sym("k_s")
     C = ca.MX.sym("C", 3, nc)
@@ -450,7 +451,6 @@ def covariance(sol: Solution) -> np.ndarray:
     K = sp.bmat([[H, G.T], [G, None]], format="csc")
     rhs = np.zeros((n + m, n))
     rhs[:n] = np.eye(n)
-    import scipy.sparse.linalg as spla
     lu = spla.splu(K)
     return lu.solve(rhs)[:n]
 
@@ -485,7 +485,7 @@ def slot_covariances(sol: Solution, cov: np.ndarray) -> tuple[np.ndarray, np.nda
 def propagate_nodes(x_start: np.ndarray, t_start_s: float, node_t_s: np.ndarray, arc: Arc, m_body_Am2: np.ndarray,
                     inertia: dyn.Inertia, max_step_s: float) -> np.ndarray:
     """States at ``node_t_s`` by RK4 from ``x_start`` at ``t_start_s`` (initial guesses of new nodes)."""
-    from .seed import Propagation
+    from .seed import Propagation, propagate
 
     grid = [t_start_s]
     for t in node_t_s:
@@ -493,7 +493,6 @@ def propagate_nodes(x_start: np.ndarray, t_start_s: float, node_t_s: np.ndarray,
         grid.extend(grid[-1] + (t - grid[-1]) * np.arange(1, n + 1) / n)
     grid = np.array(grid)
     b, r = arc.env_at(grid)
-    from .seed import propagate
     prop = Propagation(t_s=grid, left=np.zeros(0, int), frac=np.zeros(0), b_gcrf_nT=b, r_gcrf_km=r)
     states = propagate(np.asarray(x_start)[None], prop, np.asarray(m_body_Am2)[None], inertia)[:, 0]
     return states[np.searchsorted(grid, node_t_s - 1e-9)]
@@ -605,18 +604,14 @@ def robust_chi2(e_raw: np.ndarray, sigma: float, clip: float = 5.0) -> float:
     return float(np.mean(np.minimum(r2, clip * clip)))
 
 
-def _param_series(knots_s, values, cov_block, constant) -> "ParameterSeries":
-    from .results import ParameterSeries
-
+def _param_series(knots_s, values, cov_block, constant) -> ParameterSeries:
     sig = np.sqrt(np.maximum(np.diag(cov_block), 0.0)).reshape(-1, 3)
     return ParameterSeries(t_s=np.asarray(knots_s, float), value=np.asarray(values, float), sigma=sig,
                            constant=constant)
 
 
-def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> "Estimate":
+def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> Estimate:
     """Turn a solution into an `Estimate` at every reading of the arc, with covariances."""
-    from .results import Estimate
-
     cov = covariance(sol)
     cov_att, sig_w = slot_covariances(sol, cov)
     has = sol.layout.reading >= 0
@@ -642,8 +637,6 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
             g[i] = C_SCALE / sol.k
             g[ik] = -sol.c_knots[j, a] * kref / sol.k ** 2
             sig_b[j, a] = np.sqrt(max(g @ cov @ g, 0.0))
-    from .results import ParameterSeries
-
     bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
     if sol.model.dipole != "none":
         im = ix["Md"]
@@ -657,7 +650,7 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
                     status=sol.status, success=sol.success, stats=stats)
 
 
-def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> "Estimate":
+def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
 
     A solve is accepted only when its robust chi-square per reading is below
