@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .arc import Arc
-from .errors import SmootherError, SolverError
+from .errors import SolverError
 
 METHODS = ("smoother", "ekf", "ekf-rts", "de-batch")
 
@@ -58,8 +58,13 @@ def _progress_printer(stream=sys.stderr):
     return show
 
 
-def estimate(case, arc: Arc, method: str, progress=None):
-    """Run one method on an arc; returns its `Estimate`."""
+def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, resume: bool = False):
+    """Run one method on an arc; returns its `Estimate`.
+
+    An arc longer than one window (plus its overlap) goes to the sliding-window
+    smoother, which checkpoints every window under ``checkpoint_dir`` (when
+    given) and with ``resume`` continues from them.
+    """
     from .dynamics import Inertia
 
     inertia = Inertia(case.inertia_kg_m2)
@@ -69,13 +74,10 @@ def estimate(case, arc: Arc, method: str, progress=None):
 
         w = s["windows"]
         if arc.duration_s > w.length_s + w.overlap_s:
-            try:
-                from .windows import smooth_windows
-            except ImportError:
-                raise SmootherError(f"{case.path}: the arc is {arc.duration_s:.0f} s long, more than one window "
-                                    f"([windows] length_s = {w.length_s:g} s); the sliding-window smoother is "
-                                    f"not available in this version: set [arc] to a shorter span") from None
-            return smooth_windows(arc, inertia, s["smoother"], s["seed"], w, progress=progress)
+            from .windows import smooth_windows
+
+            return smooth_windows(arc, inertia, s["smoother"], s["seed"], w, progress=progress,
+                                  checkpoint_dir=checkpoint_dir, resume=resume)
         return smooth(arc, inertia, s["smoother"], s["seed"], progress=progress)
     if method in ("ekf", "ekf-rts"):
         from . import ekf
@@ -115,7 +117,7 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
     if not quiet:
         print(f"smoother: {case.name}: {arc.n} readings over {arc.duration_s:.0f} s, method {method}",
               file=sys.stderr, flush=True)
-    est = estimate(case, arc, method, progress=progress)
+    est = estimate(case, arc, method, progress=progress, checkpoint_dir=out / "checkpoints", resume=resume)
     est.stats["total_wall_s"] = time.perf_counter() - t0
     extra = {"case": case.name}
     write_params_json(out / "params.json", est, extra)

@@ -34,6 +34,8 @@ class SmootherSettings:
     bias: str = _f("constant", "bias model: constant or linear (piecewise linear with a random-walk prior, knots as "
                    "the dipole; constant on arcs shorter than two knot spacings)",
                    choices=("constant", "linear"))
+    bias_knot_s: float = _f(120.0, "spacing of the bias knots when bias = linear, s", minimum=0.0,
+                            exclusive_minimum=True)
     bias_rate_sigma_nT_per_s: float = _f(0.5, "smoothness prior of a drifting bias, nT/s", minimum=0.0,
                                          exclusive_minimum=True)
     torque_noise_Nm: float = _f(0.0, "1-sigma of a constant process-noise torque per shooting interval, N m; "
@@ -81,6 +83,15 @@ class EkfSettings:
     sigma_dipole_Am2: float = _f(3e-4, "dipole random-walk density, A m^2 / sqrt(s)", minimum=0.0)
     sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s)", minimum=0.0)
     max_step_s: float = _f(1.0, "longest prediction step, s", minimum=0.0, exclusive_minimum=True)
+    dipole_model: str = _f("walk", "residual dipole: walk (a random walk, the published filter) or panels (the walk "
+                           "plus a dipole per sunlit face proportional to the cosine of the Sun's incidence)",
+                           choices=("walk", "panels"))
+    panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
+        ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
+        "outward normals of the faces whose solar-cell currents make a dipole (dipole_model = panels), body axes")
+    sigma_panel_Am2: float = _f(0.01, "prior 1-sigma of each component of each face's dipole at normal incidence, "
+                                "A m^2", minimum=0.0)
+    sigma_panel_walk_Am2: float = _f(1e-6, "random-walk density of the face dipoles, A m^2 / sqrt(s)", minimum=0.0)
 
 
 @dataclass(frozen=True)

@@ -148,6 +148,7 @@ class _Problem:
     jac_e_fn: ca.Function
     jac_g_fn: ca.Function
     jac_xs_fn: ca.Function
+    g_fn: ca.Function
     pnames: list
     pshapes: list
     cost_history: list = field(default_factory=list)
@@ -206,9 +207,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
-        # arrival cost (windows): prior mean and sqrt-information of x0 and of (k, c0, m0)
-        "x0_mean": ca.MX.sym("x0_mean", 7), "x0_sqrt_info": ca.MX.sym("x0_sqrt_info", 7, 7),
-        "p0_mean": ca.MX.sym("p0_mean", 7), "p0_sqrt_info": ca.MX.sym("p0_sqrt_info", 7, 7),
+        # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0)),
+        # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
+        "z0_mean": ca.MX.sym("z0_mean", 14), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14, 14),
+        "Wc0": ca.MX.sym("Wc0", nc), "Wm0": ca.MX.sym("Wm0", max(nm, 1)),
     }
     pvec = ca.vertcat(*[ca.vec(v) for v in P.values()])
     k = P["k_ref"] * ks
@@ -229,9 +231,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))
     if torque:
         e_terms.append(ca.vec(Tq))
-    e_terms.append(ca.mtimes(P["x0_sqrt_info"], Xphys[:, 0] - P["x0_mean"]))
-    p0 = ca.vertcat(k, c_int[:, 0], m_int[:, 0])
-    e_terms.append(ca.mtimes(P["p0_sqrt_info"], p0 - P["p0_mean"]))
+    c0 = C_SCALE * ca.mtimes(C, P["Wc0"])
+    m0 = M_SCALE_AM2 * ca.mtimes(Md, P["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
+    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0)
+    e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     f = 0.5 * ca.sumsqr(E)
     g_cont = ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:])
@@ -263,6 +266,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         jac_e_fn=ca.Function("jac_e", [wvec, pvec], [ca.jacobian(E, wvec)]),
         jac_g_fn=ca.Function("jac_g", [wvec, pvec], [ca.jacobian(g, wvec)]),
         jac_xs_fn=ca.Function("jac_xs", [wvec, pvec], [ca.jacobian(ca.vec(xs), wvec)]),
+        g_fn=ca.Function("g", [wvec, pvec], [g]),
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P],
         cost_history=history,
     )
@@ -282,19 +286,26 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     return _SOLVERS[key]
 
 
+#: Components of the arrival-cost vector z0 (physical units): state, k, offsets k·ΔB, dipole.
+Z0_NAMES = ("q1", "q2", "q3", "q4", "wx", "wy", "wz", "k", "cx", "cy", "cz", "mx", "my", "mz")
+
+
 @dataclass
 class Prior:
-    """Arrival cost of a window: Gaussian priors on the first state and on (k, c(t0), m(t0)).
+    """Arrival cost of a window: a Gaussian prior on z0 = (q, ω at the first node, k, c(t0), m(t0)).
 
-    ``x0_mean`` (7,) physical units; ``x0_sqrt_info`` (7, 7) an upper factor of
-    the information; ``p0_mean`` (7,) = (k, c (3) sensor units, m (3) A m²);
-    ``p0_sqrt_info`` (7, 7).  Zero information switches a prior off.
+    ``mean`` (14,) physical units (rad/s, sensor units, A m²; order `Z0_NAMES`);
+    ``sqrt_info`` (14, 14) a square root R of the information (RᵀR = P⁻¹,
+    rank-deficient where a direction carries no information, e.g. the
+    quaternion's norm).  Zero information switches the prior off.
     """
 
-    x0_mean: np.ndarray = field(default_factory=lambda: np.zeros(7))
-    x0_sqrt_info: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))
-    p0_mean: np.ndarray = field(default_factory=lambda: np.zeros(7))
-    p0_sqrt_info: np.ndarray = field(default_factory=lambda: np.zeros((7, 7)))
+    mean: np.ndarray = field(default_factory=lambda: np.zeros(14))
+    sqrt_info: np.ndarray = field(default_factory=lambda: np.zeros((14, 14)))
+
+    @property
+    def active(self) -> bool:
+        return bool(np.any(self.sqrt_info))
 
 
 @dataclass
@@ -369,8 +380,10 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "dt": layout.dt_s.T, "b": b.reshape(-1, 3).T, "r": r.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
         "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
         "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
-        "x0_mean": prior.x0_mean, "x0_sqrt_info": prior.x0_sqrt_info,
-        "p0_mean": prior.p0_mean, "p0_sqrt_info": prior.p0_sqrt_info,
+        "z0_mean": prior.mean, "z0_sqrt_info": prior.sqrt_info,
+        "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
+        "Wm0": (hat_weights(layout.node_t_s[:1], model.dipole_knots_s)[0] if model.dipole != "none"
+                else np.zeros(1)),
     }
     return np.concatenate([np.asarray(vals[n], dtype=float).ravel(order="F") for n in prob.pnames])
 
@@ -519,14 +532,124 @@ def choose_model(settings: SmootherSettings, duration_s: float, dipole: str | No
 def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str) -> Model:
     """Knots of the dipole and bias models over [t0, t1]."""
     dk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if dipole == "linear" else np.array([t0_s])
-    long_enough = (t1_s - t0_s) >= 2 * settings.dipole_knot_s
-    bk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if settings.bias == "linear" and long_enough \
+    long_enough = (t1_s - t0_s) >= 2 * settings.bias_knot_s
+    bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.torque_noise_Nm > 0)
 
 
 def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
     return hat_weights(np.atleast_1d(t_s), knots_s) @ values
+
+
+def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia: dyn.Inertia,
+                 max_step_s: float) -> Initial:
+    """Warm start of a new layout from a previous solution (a shorter stage or the last window).
+
+    Nodes inside the previous span take its state at the nearest slot; later
+    nodes are propagated from its last state with its last dipole.  k is kept;
+    bias and dipole knots are interpolated, and held constant beyond.
+    """
+    old_t = prev.layout.node_t_s
+    inside = layout.node_t_s <= old_t[-1] + 1e-9
+    xn = np.empty((layout.M + 1, 7))
+    all_t = np.concatenate([old_t[:1], prev.layout.slot_t_s.ravel()])
+    all_x = np.concatenate([prev.x_nodes[:1], prev.x_slots.reshape(-1, 7)])
+    idx = np.clip(np.searchsorted(all_t, layout.node_t_s[inside] - 1e-9), 0, len(all_t) - 1)
+    xn[inside] = all_x[idx]
+    has_dipole = prev.model.dipole != "none"
+    if np.any(~inside):
+        m_end = _values_at(prev.model.dipole_knots_s, prev.m_knots, old_t[-1:])[0] if has_dipole else np.zeros(3)
+        xn[~inside] = propagate_nodes(prev.x_slots[-1, -1], old_t[-1], layout.node_t_s[~inside], arc,
+                                      m_end, inertia, max_step_s)
+    c_k = _values_at(prev.model.bias_knots_s, prev.c_knots, model.bias_knots_s)
+    m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s) if has_dipole
+           else np.zeros((len(model.dipole_knots_s), 3)))
+    return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k)
+
+
+def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
+    """Linear map A (14, n_w): z(t) = A w of the state at node time ``t_s``, k, c(t) and m(t)."""
+    prob, lay, model = sol.problem, sol.layout, sol.model
+    j = int(np.argmin(np.abs(lay.node_t_s - t_s)))
+    if abs(lay.node_t_s[j] - t_s) > 1e-6:
+        raise ValueError(f"t = {t_s} s is not a node of the solution")
+    A = np.zeros((14, prob.n_w))
+    ix = prob.index
+    scale = np.array([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S])
+    for i in range(7):
+        A[i, ix["X"].start + 7 * j + i] = scale[i]
+    ks = sol.w_opt[ix["k"]][0]
+    A[7, ix["k"].start] = sol.k / ks
+    wc = hat_weights(np.array([t_s]), model.bias_knots_s)[0]
+    for a in range(3):
+        A[8 + a, ix["C"].start + a + 3 * np.arange(len(wc))] = C_SCALE * wc
+    if model.dipole != "none":
+        wm = hat_weights(np.array([t_s]), model.dipole_knots_s)[0]
+        for a in range(3):
+            A[11 + a, ix["Md"].start + a + 3 * np.arange(len(wm))] = M_SCALE_AM2 * wm
+    return A
+
+
+def _p_slice(prob: _Problem, name: str) -> slice:
+    o = 0
+    for n, shape in zip(prob.pnames, prob.pshapes):
+        size = int(np.prod(shape))
+        if n == name:
+            return slice(o, o + size)
+        o += size
+    raise KeyError(name)
+
+
+def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
+    """The arrival cost at node time ``t_s`` for the next window: the *filtered* estimate there.
+
+    The next window re-uses the readings from ``t_s`` on, so the prior must
+    hold only the information of the readings before ``t_s`` (and of this
+    window's own arrival cost); a smoothed prior would count the overlap twice.
+    Linearised at the solution: the readings from ``t_s`` on get weight zero,
+    one Gauss-Newton step of the constrained problem gives the filtered mean,
+    and the top-left block of the KKT inverse its covariance (Bard 1974).
+    Returns the `Prior` and the covariance (14, 14) of z in physical units.
+    """
+    prob = sol.problem
+    p = sol.p_val.copy()
+    w_sl = _p_slice(prob, "w")
+    late = (sol.layout.slot_t_s >= t_s - 1e-9).ravel()        # the (S, M) F-order vec = (M, S) C-order
+    p[w_sl][late] = 0.0
+    J = sp.csc_matrix(prob.jac_e_fn(sol.w_opt, p).sparse())
+    _, E = prob.residual_fn(sol.w_opt, p)
+    G = sp.csc_matrix(prob.jac_g_fn(sol.w_opt, p).sparse())
+    g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
+    H = (J.T @ J).tocsc()
+    n, m = H.shape[0], G.shape[0]
+    K = sp.bmat([[H, G.T], [G, None]], format="csc")
+    lu = spla.splu(K)
+    A = _z0_map(sol, t_s)
+    step = lu.solve(np.concatenate([-(J.T @ np.asarray(E).ravel()), -g]))[:n]
+    rhs = np.zeros((n + m, 14))
+    rhs[:n] = A.T
+    cov = A @ lu.solve(rhs)[:n]
+    cov = 0.5 * (cov + cov.T)
+    mean = A @ (sol.w_opt + step)
+    mean[:4] /= np.linalg.norm(mean[:4])
+    return Prior(mean=mean, sqrt_info=sqrt_information(cov)), cov
+
+
+def sqrt_information(cov: np.ndarray, rcond: float = 1e-9) -> np.ndarray:
+    """R with RᵀR the pseudo-inverse of ``cov``, computed on the correlation scale.
+
+    Directions with (relative) variance below ``rcond`` carry no usable
+    information and are dropped (the quaternion's norm direction): their
+    rows of R are zero, so R stays square.
+    """
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    lam, V = np.linalg.eigh(corr)
+    keep = lam > rcond * lam.max()
+    R = np.zeros_like(cov)
+    R[:keep.sum()] = (V[:, keep] / np.sqrt(lam[keep])).T / d[None, :]
+    return R
 
 
 def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, start: "Initial",
@@ -559,29 +682,10 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         if prev is None:
             xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)
+            init = Initial(x_nodes=xn, k=k, c_knots=np.repeat(np.atleast_2d(c), len(model.bias_knots_s), axis=0),
+                           m_knots=np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0))
         else:
-            old_t = prev.layout.node_t_s
-            inside = layout.node_t_s <= old_t[-1] + 1e-9
-            xn = np.empty((layout.M + 1, 7))
-            # earlier nodes: from the previous solution's slot states (nearest time)
-            all_t = np.concatenate([old_t[:1], prev.layout.slot_t_s.ravel()])
-            all_x = np.concatenate([prev.x_nodes[:1], prev.x_slots.reshape(-1, 7)])
-            idx = np.clip(np.searchsorted(all_t, layout.node_t_s[inside] - 1e-9), 0, len(all_t) - 1)
-            xn[inside] = all_x[idx]
-            m_end = _values_at(prev.model.dipole_knots_s, prev.m_knots, old_t[-1:])[0] \
-                if prev.model.dipole != "none" else np.zeros(3)
-            if np.any(~inside):
-                xn[~inside] = propagate_nodes(prev.x_slots[-1, -1], old_t[-1], layout.node_t_s[~inside], arc,
-                                              m_end, inertia, settings.max_step_s)
-            k = prev.k
-        if prev is None:
-            c_k = np.repeat(np.atleast_2d(c), len(model.bias_knots_s), axis=0)
-            m_k = np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0)
-        else:
-            c_k = _values_at(prev.model.bias_knots_s, prev.c_knots, model.bias_knots_s)
-            m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s)
-                   if prev.model.dipole != "none" else np.zeros((len(model.dipole_knots_s), 3)))
-        init = Initial(x_nodes=xn, k=k, c_knots=c_k, m_knots=m_k)
+            init = initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
         st = settings if last else dataclasses.replace(settings, max_iter=min(settings.stage_max_iter,
                                                                                settings.max_iter))
         sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
@@ -650,21 +754,29 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
                     status=sol.status, success=sol.success, stats=stats)
 
 
-def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
+@dataclass
+class Found:
+    """What `find_solution` returns: the best solution, whether it is accepted, and its record."""
+
+    solution: Solution
+    chi2_robust: float
+    accepted: bool
+    stats: dict
+
+
+def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float,
+                  progress=None) -> Found:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
 
     A solve is accepted only when its robust chi-square per reading is below
     ``chi2_accept`` (IPOPT can report success at a wrong minimum); otherwise
     the next polished seed candidate is tried, up to ``max_reseeds`` times.
-    The returned Estimate has ``success = False`` when none was accepted.
     """
     from . import seed as seedmod
-    from .arc import noise_sigma_from_data
 
-    t_all = time.perf_counter()
-    sigma = arc.sigma if arc.sigma is not None else noise_sigma_from_data(arc)
     dipole = choose_model(settings, arc.duration_s)
     sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+    seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
     best = None
     tried = 0
@@ -680,6 +792,8 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
             seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
                                                 subarc_s=1.5 * seed_settings.subarc_s)
             sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+            seed_wall += sd.wall_s
+            seed_evals += sd.evaluations
             tried = 0
             cand = sd
         start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
@@ -703,11 +817,10 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
                       f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
     sol, chi2r, rank = best
     accepted = chi2r <= settings.chi2_accept and not rank[0]
-    n = int(np.sum(sol.layout.reading >= 0))
     stats = {
-        "sigma_meas_source": "case" if arc.sigma is not None else "estimated from the data's fourth differences",
-        "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r, "n_readings": n,
-        "seed": {"wall_s": sd.wall_s, "evaluations": sd.evaluations, "rms": sd.rms, "covered_s": sd.covered_s,
+        "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
+        "n_readings": int(np.sum(sol.layout.reading >= 0)),
+        "seed": {"wall_s": seed_wall, "evaluations": seed_evals, "rms": sd.rms, "covered_s": sd.covered_s,
                  "cost_history": sd.history},
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
@@ -716,12 +829,36 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
     }
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
-                      f"(unmodelled field, bias or dipole variation); the covariance is scaled by chi2/n")
-    status = sol.status if accepted else f"rejected ({sol.status}, robust chi2/n = {chi2r:.3g})"
-    est = to_estimate(sol, arc, sigma, "smoother", stats)
-    est.success = bool(accepted and sol.success)
+                      f"(unmodelled field, bias or dipole variation)")
+    return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+def reading_sigma(arc: Arc) -> tuple[float, str]:
+    """The reading noise to weight by: the case's, or estimated from the data's high-frequency part."""
+    from .arc import noise_sigma_from_data
+
+    if arc.sigma is not None:
+        return float(arc.sigma), "case"
+    return noise_sigma_from_data(arc), "estimated from the data's fourth differences"
+
+
+def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Estimate:
+    """The `Estimate` of a found solution, with its trust status and post-fit noise level."""
+    sol = found.solution
+    status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
+    est = to_estimate(sol, arc, sigma, method, dict(found.stats))
+    est.success = bool(found.accepted and sol.success)
     est.status = status
+    est.stats["sigma_post_fit"] = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
+    return est
+
+
+def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
+    """Reconstruct one arc with no initial guess (`find_solution`); ``success`` False when none was accepted."""
+    t_all = time.perf_counter()
+    sigma, source = reading_sigma(arc)
+    found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
+    est = finish(found, arc, sigma)
+    est.stats["sigma_meas_source"] = source
     est.stats["wall_s"] = time.perf_counter() - t_all
-    post = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
-    est.stats["sigma_post_fit"] = post
     return est

@@ -1,0 +1,446 @@
+"""The sliding-window smoother of long arcs: windows chained by an arrival cost, stitched, resumable.
+
+A long arc is cut into *segments* at telemetry gaps longer than the dynamics
+can bridge (``[windows] max_gap_s``); each segment into windows of
+``length_s`` overlapping by ``overlap_s``, their starts a whole number of
+shooting intervals apart so that every window starts on a node of the one
+before.  Per segment:
+
+1. the first window is found with no initial guess (`smoother.find_solution`:
+   DE seed, continuation, acceptance), then re-solved on the window grid;
+2. each next window is warm-started from the last (`smoother.initial_from`)
+   and carries the *filtered* arrival cost of the last at its start
+   (`smoother.arrival_prior`: the information of the readings before the
+   start only, so the overlap is not counted twice);
+3. a window whose solve fails, whose robust chi-square jumps, or whose start
+   disagrees with the prediction (arrival-cost residual beyond its chi-square
+   99.9 % point) is re-seeded by the DE search; every such event is recorded.
+
+Stitching: each window contributes the readings between the midpoints of its
+overlaps with its neighbours; at each seam the two windows' attitudes at the
+reading nearest the seam are compared (``seam_jump_deg`` against the 1-sigma
+there).  k, ΔB and the dipole are joined into time series (the last window's
+k, which holds the whole segment's information through the arrival costs,
+is the segment's k).
+
+Every finished window is checkpointed atomically (``window-NNNN.npz``) under
+the run's output folder; ``--resume`` reloads them, rebuilds the last
+window's solution exactly from its saved decision and parameter vectors, and
+goes on, giving the same result as an uninterrupted run.  Memory: only the
+stitched readings and the last window are held.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from . import attitude as att
+from . import dynamics as dyn
+from . import smoother as sm
+from .arc import Arc
+from .errors import SmootherError
+from .results import Estimate, ParameterSeries
+from .settings import SmootherSettings, WindowSettings
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Window:
+    """One planned window: readings in [start_s, stop_s]; its grid ends at ``grid_stop_s``."""
+
+    segment: int
+    index: int            # within the segment
+    start_s: float
+    stop_s: float
+    grid_stop_s: float
+    core_start_s: float   # the readings this window contributes: [core_start_s, core_stop_s)
+    core_stop_s: float
+    first: bool           # first window of its segment
+
+
+def segments(t_s: np.ndarray, max_gap_s: float) -> list[tuple[int, int]]:
+    """Index ranges [i0, i1) of the readings between gaps longer than ``max_gap_s``."""
+    cut = np.nonzero(np.diff(t_s) > max_gap_s)[0] + 1
+    edges = np.concatenate([[0], cut, [len(t_s)]])
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def plan(t_s: np.ndarray, ws: WindowSettings, interval_s: float) -> list[Window]:
+    """The windows of an arc: per segment, starts ``step`` apart (a multiple of the shooting interval).
+
+    The last window of a segment ends at the segment's last reading and is
+    between ``overlap_s`` and ``length_s`` long.
+    """
+    step = max(interval_s, np.floor((ws.length_s - ws.overlap_s) / interval_s + 1e-9) * interval_s)
+    out = []
+    for g, (i0, i1) in enumerate(segments(t_s, ws.max_gap_s)):
+        s0, s1 = float(t_s[i0]), float(t_s[i1 - 1])
+        span = s1 - s0
+        n = 1 if span <= ws.length_s + ws.overlap_s else int(np.ceil((span - ws.length_s) / step - 1e-9)) + 1
+        starts = [s0 + i * step for i in range(n)]
+        stops = [min(a + ws.length_s, s1) if i < n - 1 else s1 for i, a in enumerate(starts)]
+        seams = [(starts[i + 1] + stops[i]) / 2 for i in range(n - 1)]
+        for i in range(n):
+            length = stops[i] - starts[i]
+            m = max(1, int(np.ceil(length / interval_s - 1e-9)))
+            out.append(Window(segment=g, index=i, start_s=starts[i], stop_s=stops[i],
+                              grid_stop_s=starts[i] + m * interval_s,
+                              core_start_s=-np.inf if i == 0 else seams[i - 1],
+                              core_stop_s=np.inf if i == n - 1 else seams[i], first=i == 0))
+    return out
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def inputs_hash(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings,
+                ws: WindowSettings) -> str:
+    """A hash of everything a windowed run's result depends on (checkpoints are valid only for it)."""
+    h = hashlib.sha256()
+    for a in (arc.t_s, arc.axis, arc.y, arc.b_gcrf_nT, arc.r_gcrf_km, np.asarray(inertia.J)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((str(arc.epoch0), arc.sigma, settings, seed_settings, ws, CHECKPOINT_VERSION)).encode())
+    return h.hexdigest()[:16]
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@dataclass
+class WindowResult:
+    """What a finished window leaves behind: its readings' estimates, parameters, record and solution."""
+
+    window: Window
+    accepted: bool
+    record: dict
+    t_s: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    cov_att: np.ndarray
+    sigma_omega: np.ndarray
+    residual: np.ndarray
+    k: float
+    sigma_k: float
+    bias: ParameterSeries
+    dipole: ParameterSeries
+    # to rebuild the solution (warm start and arrival cost of the next window)
+    w_opt: np.ndarray = field(repr=False, default=None)
+    p_val: np.ndarray = field(repr=False, default=None)
+    k_ref: float = 1.0
+    model: sm.Model | None = None
+    solver_stats: dict = field(default_factory=dict)
+
+
+def _series_arrays(prefix: str, s: ParameterSeries) -> dict:
+    return {f"{prefix}_t": s.t_s, f"{prefix}_v": s.value, f"{prefix}_s": s.sigma,
+            f"{prefix}_c": np.array(s.constant)}
+
+
+def _series_from(z, prefix: str) -> ParameterSeries:
+    return ParameterSeries(t_s=z[f"{prefix}_t"], value=z[f"{prefix}_v"], sigma=z[f"{prefix}_s"],
+                           constant=bool(z[f"{prefix}_c"]))
+
+
+def save_checkpoint(folder: Path, r: WindowResult, key: str) -> None:
+    """Write one finished window atomically (a reader never sees half a checkpoint)."""
+    meta = {"key": key, "version": CHECKPOINT_VERSION, "window": dataclasses.asdict(r.window),
+            "accepted": r.accepted, "record": r.record, "k": r.k, "sigma_k": r.sigma_k, "k_ref": r.k_ref,
+            "solver_stats": r.solver_stats,
+            "model": None if r.model is None else {"dipole": r.model.dipole, "torque": r.model.torque}}
+    arrays = {"t_s": r.t_s, "q": r.q, "omega": r.omega, "cov_att": r.cov_att, "sigma_omega": r.sigma_omega,
+              "residual": r.residual, **_series_arrays("bias", r.bias), **_series_arrays("dipole", r.dipole),
+              "meta": np.frombuffer(json.dumps(meta, default=float).encode(), dtype=np.uint8)}
+    if r.w_opt is not None:
+        arrays.update(w_opt=r.w_opt, p_val=r.p_val, dipole_knots=r.model.dipole_knots_s,
+                      bias_knots=r.model.bias_knots_s)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    _atomic_bytes(folder / f"window-{_ordinal(r.window):04d}.npz", buf.getvalue())
+
+
+def _ordinal(w: Window) -> int:
+    return w.segment * 100000 + w.index
+
+
+def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[WindowResult]:
+    """The consecutive finished windows of an earlier run with the same inputs, in plan order."""
+    out = []
+    for w in windows:
+        path = folder / f"window-{_ordinal(w):04d}.npz"
+        if not path.exists():
+            break
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            if meta.get("key") != key:
+                raise SmootherError(f"{path}: checkpoint of other inputs (case, telemetry or settings changed); "
+                                    f"delete {folder} or run without --resume")
+            model = None
+            w_opt = p_val = None
+            if "w_opt" in z.files:
+                model = sm.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
+                                 bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"])
+                w_opt, p_val = z["w_opt"], z["p_val"]
+            out.append(WindowResult(window=Window(**meta["window"]), accepted=meta["accepted"],
+                                    record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],
+                                    cov_att=z["cov_att"], sigma_omega=z["sigma_omega"], residual=z["residual"],
+                                    k=meta["k"], sigma_k=meta["sigma_k"], bias=_series_from(z, "bias"),
+                                    dipole=_series_from(z, "dipole"), w_opt=w_opt, p_val=p_val,
+                                    k_ref=meta["k_ref"], model=model, solver_stats=meta["solver_stats"]))
+    return out
+
+
+# --------------------------------------------------------------------------- one window
+
+def _layout(sub: Arc, w: Window, settings: SmootherSettings) -> sm.Layout:
+    return sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s,
+                          t_stop_s=w.grid_stop_s)
+
+
+def _model(w: Window, settings: SmootherSettings, dipole: str) -> sm.Model:
+    return sm.make_model(settings, w.start_s, w.grid_stop_s, dipole)
+
+
+def rebuild_solution(r: WindowResult, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
+                     sigma: float) -> sm.Solution:
+    """The `Solution` of a checkpointed window, recomputed exactly from its decision and parameter vectors."""
+    w = r.window
+    sub = arc.slice(w.start_s, w.stop_s)
+    layout = _layout(sub, w, settings)
+    prob = sm.get_problem(inertia, layout, r.model, settings)
+    st = r.solver_stats
+    return sm._unpack(prob, np.asarray(r.w_opt), np.asarray(r.p_val), layout, r.model, r.k_ref, sigma,
+                      {"return_status": st["status"], "success": st["success"], "iter_count": st["iterations"]},
+                      st["solve_s"])
+
+
+def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool, record: dict) -> WindowResult:
+    est = sm.to_estimate(sol, sub, sigma, "smoother", {})
+    return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
+                        omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
+                        residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
+                        dipole=est.dipole_Am2, w_opt=sol.w_opt, p_val=sol.p_val,
+                        k_ref=float(sol.k / sol.w_opt[sol.problem.index["k"]][0]), model=sol.model,
+                        solver_stats={"status": sol.status, "success": sol.success,
+                                      "iterations": sol.iterations, "solve_s": sol.solve_s})
+
+
+def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, progress) -> tuple:
+    """A window with no usable predecessor: DE seed and continuation, then re-solved on the window grid."""
+    found = sm.find_solution(sub, inertia, settings, seed_settings, sigma, progress=progress)
+    layout = _layout(sub, w, settings)
+    model = _model(w, settings, found.stats["dipole_model"])
+    init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
+    sol = sm.solve(sub, inertia, settings, model, init, sigma, layout=layout)
+    chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
+    accepted = found.accepted and chi2r <= settings.chi2_accept
+    info = {"seed_s": found.stats["seed"]["wall_s"], "seed_attempts": len(found.stats["attempts"]),
+            "seed_events": found.stats["events"]}
+    return sol, chi2r, accepted, info
+
+
+def _arrival_chi2(sol: sm.Solution, prior: sm.Prior) -> tuple[float, int]:
+    """The arrival-cost residual ‖R (z0 − mean)‖² of a solved window and its degrees of freedom."""
+    A = sm._z0_map(sol, float(sol.layout.node_t_s[0]))
+    z = A @ sol.w_opt
+    r = prior.sqrt_info @ (z - prior.mean)
+    return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
+
+
+def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float | None, inertia, settings,
+                 seed_settings, sigma: float, progress=None) -> tuple[sm.Solution, WindowResult]:
+    """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch."""
+    t0 = time.perf_counter()
+    sub = arc.slice(w.start_s, w.stop_s)
+    record = {"segment": w.segment, "window": w.index, "start_s": w.start_s, "stop_s": w.stop_s,
+              "n_readings": sub.n, "events": []}
+    dipole = sm.choose_model(settings, w.stop_s - w.start_s)
+    if prev is None:
+        sol, chi2r, accepted, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress)
+        record.update(start="DE seed", **info)
+    else:
+        prior, _ = sm.arrival_prior(prev, w.start_s)
+        layout = _layout(sub, w, settings)
+        model = _model(w, settings, dipole)
+        init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+        sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+        chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
+        a2, dof = _arrival_chi2(sol, prior)
+        record.update(start="warm (previous window, arrival cost)", arrival_chi2=a2, arrival_dof=dof)
+        trouble = []
+        if not sol.success:
+            trouble.append(f"solver status {sol.status}")
+        if chi2r > settings.chi2_accept or (prev_chi2 is not None and chi2r > 3.0 * max(prev_chi2, 1.0)):
+            trouble.append(f"robust chi2/n jumped to {chi2r:.3g} (previous window {prev_chi2:.3g})")
+        if a2 > chi2_dist.ppf(0.999, dof):
+            trouble.append(f"start disagrees with the previous window's prediction (arrival chi2 {a2:.3g} "
+                           f"for {dof} dof)")
+        accepted = not trouble
+        if trouble:
+            record["events"].append({"t_s": w.start_s, "kind": "re-seed",
+                                     "detail": "; ".join(trouble) + ": re-seeded by the DE search"})
+            sol2, chi2r2, acc2, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress)
+            if acc2 or chi2r2 < chi2r:
+                sol, chi2r, accepted = sol2, chi2r2, acc2
+                record.update(start="DE seed (re-seeded)", **info)
+    record.update(status=sol.status, iterations=sol.iterations, chi2_robust=chi2r, chi2=sol.chi2,
+                  accepted=bool(accepted), wall_s=time.perf_counter() - t0, dipole_model=sol.model.dipole)
+    if not accepted:
+        record["events"].append({"t_s": w.start_s, "kind": "rejected",
+                                 "detail": f"window not accepted ({sol.status}, robust chi2/n {chi2r:.3g}); "
+                                           f"its readings are left out of the output"})
+    return sol, _result(w, sol, sub, sigma, bool(accepted), record)
+
+
+# --------------------------------------------------------------------------- the run
+
+def _core(r: WindowResult) -> np.ndarray:
+    w = r.window
+    return (r.t_s >= w.core_start_s) & (r.t_s < w.core_stop_s)
+
+
+def _seam(prev: WindowResult, cur: WindowResult) -> dict:
+    """Attitude jump at the seam between two windows, at the reading nearest the seam, against 1-sigma.
+
+    The two estimates differ by a random amount of variance about P_before −
+    P_after (the later window knows all the earlier one knew, through its
+    arrival cost, and more), so the jump is compared with the larger sigma.
+    """
+    t = cur.window.core_start_s
+    i = int(np.argmin(np.abs(prev.t_s - t)))
+    j = int(np.argmin(np.abs(cur.t_s - prev.t_s[i])))
+    jump = float(np.degrees(att.error_angle_rad(cur.q[j], prev.q[i])))
+    sig_prev = float(np.degrees(np.sqrt(np.trace(prev.cov_att[i]))))
+    sig_next = float(np.degrees(np.sqrt(np.trace(cur.cov_att[j]))))
+    # the output's 1-sigma at the seam: the earlier window's (it holds less data, so the larger) side
+    sig = max(sig_prev, sig_next)
+    return {"t_s": float(cur.t_s[j]), "jump_deg": jump, "sigma_before_deg": sig_prev, "sigma_after_deg": sig_next,
+            "jump_over_sigma": jump / sig if sig > 0 else float("inf")}
+
+
+def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> ParameterSeries:
+    """One piecewise-linear series from the windows' series, each restricted to its core span."""
+    ts, vs, ss = [], [], []
+    for s, a, b in parts:
+        inside = (s.t_s > a) & (s.t_s < b)
+        t = np.concatenate([[a], s.t_s[inside], [b]])
+        ts.append(t)
+        vs.append(s.at(t))
+        ss.append(s.sigma_at(t))
+    t = np.concatenate(ts)
+    order = np.argsort(t, kind="stable")
+    return ParameterSeries(t_s=t[order], value=np.concatenate(vs)[order], sigma=np.concatenate(ss)[order],
+                           constant=False)
+
+
+def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings,
+                   ws: WindowSettings, progress=None, checkpoint_dir: str | Path | None = None,
+                   resume: bool = False) -> Estimate:
+    """Reconstruct a long arc window by window (module docstring); progress bar unless ``progress`` is None."""
+    from tqdm import tqdm
+
+    t_all = time.perf_counter()
+    sigma, sigma_source = sm.reading_sigma(arc)
+    windows = plan(arc.t_s, ws, settings.shooting_interval_s)
+    key = inputs_hash(arc, inertia, settings, seed_settings, ws)
+    folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    done: list[WindowResult] = []
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        if resume:
+            done = load_checkpoints(folder, key, windows)
+        else:
+            for old in folder.glob("window-*.npz"):
+                old.unlink()
+    bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
+               file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+    # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
+    cores, records, seams, bias_parts, dipole_parts, k_rows = [], [], [], [], [], []
+    last: WindowResult | None = None
+    prev_sol: sm.Solution | None = None
+
+    def absorb(r: WindowResult):
+        nonlocal last
+        records.append(r.record)
+        if r.accepted:
+            c = _core(r)
+            cores.append((r.t_s[c], r.q[c], r.omega[c], r.cov_att[c], r.sigma_omega[c], r.residual[c]))
+            a = max(r.window.core_start_s, r.t_s[0])
+            b = min(r.window.core_stop_s, r.t_s[-1])
+            bias_parts.append((r.bias, a, b))
+            dipole_parts.append((r.dipole, a, b))
+            k_rows.append({"segment": r.window.segment, "window": r.window.index, "t_s": float(0.5 * (a + b)),
+                           "k": r.k, "sigma_k": r.sigma_k})
+            if last is not None and last.accepted and last.window.segment == r.window.segment:
+                seams.append(_seam(last, r))
+        last = r
+        bar.update(round(min(r.window.core_stop_s, arc.t_s[-1]) - max(r.window.core_start_s, arc.t_s[0])))
+        bar.set_postfix_str(f"window {len(records)}/{len(windows)}, chi2/n {r.record['chi2_robust']:.2f}")
+
+    for r in done:
+        absorb(r)
+    if done:
+        if done[-1].accepted and done[-1].w_opt is not None:
+            prev_sol = rebuild_solution(done[-1], arc, inertia, settings, sigma)
+    for w in windows[len(done):]:
+        pred = prev_sol if (not w.first and last is not None and last.accepted) else None
+        prev_chi2 = last.record["chi2_robust"] if pred is not None else None
+        sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None)
+        if w.first and w.segment > 0:
+            r.record["events"].insert(0, {"t_s": w.start_s, "kind": "new segment",
+                                          "detail": f"telemetry gap longer than {ws.max_gap_s:g} s before "
+                                                    f"{w.start_s:.0f} s: a fresh start"})
+        if folder is not None:
+            save_checkpoint(folder, r, key)
+        absorb(r)
+        prev_sol = sol if r.accepted else None
+        r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
+    bar.close()
+    return _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
+                   t_all, len(done))
+
+
+def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source, t_all,
+            n_resumed) -> Estimate:
+    events = [dict(e, segment=r["segment"], window=r["window"]) for r in records for e in r["events"]]
+    n_ok = sum(r["accepted"] for r in records)
+    if not cores:
+        raise SmootherError("no window of the arc was accepted: " + "; ".join(e["detail"] for e in events[-3:]))
+    t, q, om, cov, sw, res = (np.concatenate(x) for x in zip(*cores))
+    worst = max(seams, key=lambda s: s["jump_over_sigma"]) if seams else None
+    last_ok = k_rows[-1]
+    stats = {
+        "windows": records, "events": events, "seams": seams, "k_series": k_rows,
+        "n_windows": len(windows), "n_windows_accepted": n_ok,
+        "n_segments": len({w.segment for w in windows}),
+        "largest_seam_jump_deg": max((s["jump_deg"] for s in seams), default=0.0),
+        "largest_seam_jump_over_sigma": worst["jump_over_sigma"] if worst else 0.0,
+        "sigma_meas_source": sigma_source, "n_readings": int(len(t)),
+        "chi2_robust": float(np.mean(np.minimum((res / sigma) ** 2, 25.0))),
+        "iterations": int(sum(r["iterations"] for r in records)),
+        "wall_s": time.perf_counter() - t_all, "resumed_windows": n_resumed,
+        "seed": {"wall_s": float(sum(r.get("seed_s", 0.0) for r in records))},
+    }
+    success = n_ok == len(windows)
+    status = "Solve_Succeeded (all windows accepted)" if success else \
+        f"partial: {n_ok} of {len(windows)} windows accepted (the others' readings are left out)"
+    return Estimate(method="smoother", epoch0=arc.epoch0, t_s=t, q=att.continuous_sign(q), omega_body_rad_s=om,
+                    cov_att_rad2=cov, sigma_omega_rad_s=sw, k=last_ok["k"], sigma_k=last_ok["sigma_k"],
+                    bias_nT=_join_series(bias_parts), dipole_Am2=_join_series(dipole_parts), residual=res,
+                    sigma_meas=sigma, status=status, success=n_ok > 0, stats=stats)

@@ -1,0 +1,184 @@
+"""The sliding-window smoother: the plan, the arrival cost against the batch solution, stitching, resume.
+
+The central check (issue: "a wrong arrival cost makes a moving-horizon
+estimator worse than a Kalman filter"): on a model-consistent arc, windows
+chained by `smoother.arrival_prior` end with exactly the batch solution of the
+whole span (the last window holds all the information), and every earlier
+window differs from the batch solution by less than its own 1-sigma.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from smoother import attitude as att
+from smoother import dynamics as dyn
+from smoother import smoother as sm
+from smoother import windows as wn
+from smoother.case import load_case
+from smoother.errors import SmootherError
+from smoother.pipeline import build_arc
+from smoother.settings import SeedSettings, SmootherSettings, WindowSettings
+from smoother.simulator import simulate_spec
+from smoother.telemetry import read_truth
+from test_smoother import SPEC, _truth_initial
+
+INTERVAL_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def arc_20min(tmp_path_factory):
+    """A model-consistent 20-min arc whose readings (0..1200 s) end on a shooting node."""
+    d = tmp_path_factory.mktemp("windows")
+    (d / "spec.toml").write_text(SPEC.format(duration=1201.0))
+    simulate_spec(d / "spec.toml", d / "case")
+    case = load_case(d / "case" / "case.toml")
+    return case, build_arc(case), read_truth(d / "case" / "truth.csv")
+
+
+def test_plan_covers_the_arc_with_aligned_windows_and_disjoint_cores():
+    t = np.concatenate([np.arange(0.0, 5000.0), np.arange(6000.0, 8000.0)])   # a 1000-s gap
+    ws = WindowSettings(length_s=1800.0, overlap_s=600.0, max_gap_s=600.0)
+    plan = wn.plan(t, ws, INTERVAL_S)
+    assert {w.segment for w in plan} == {0, 1}
+    for g in (0, 1):
+        seg = [w for w in plan if w.segment == g]
+        inside = t[(t >= seg[0].start_s) & (t <= seg[-1].stop_s)]
+        assert seg[0].first and not any(w.first for w in seg[1:])
+        assert seg[0].start_s == inside[0] and seg[-1].stop_s == inside[-1]
+        for a, b in zip(seg[:-1], seg[1:]):
+            assert (b.start_s - a.start_s) % INTERVAL_S == 0          # starts on a node of the window before
+            assert a.stop_s - b.start_s == pytest.approx(ws.overlap_s)
+            assert a.core_stop_s == b.core_start_s                    # cores partition the segment
+        for w in seg:
+            if len(seg) > 1:
+                assert ws.overlap_s < w.stop_s - w.start_s <= ws.length_s
+            else:                                                      # a short segment is one window
+                assert w.stop_s - w.start_s <= ws.length_s + ws.overlap_s
+            assert w.grid_stop_s >= w.stop_s and (w.grid_stop_s - w.start_s) % INTERVAL_S == 0
+
+
+def test_sqrt_information_is_a_pseudo_inverse_factor():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(14, 13)) * np.logspace(-6, 1, 14)[:, None]      # rank 13, wildly scaled
+    cov = A @ A.T
+    R = sm.sqrt_information(cov)
+    assert R.shape == (14, 14) and np.sum(np.any(R != 0, axis=1)) == 13
+    # on the range of cov, RᵀR inverts it
+    x = A @ rng.normal(size=13)
+    np.testing.assert_allclose(cov @ (R.T @ R) @ x, x, rtol=1e-6, atol=1e-9 * np.linalg.norm(x))
+
+
+def _chain(arc, truth, inertia, settings, ws):
+    """Windows from a truth-initialised first window, each next one with the arrival cost; and the batch."""
+    plan = wn.plan(arc.t_s, ws, INTERVAL_S)
+    results, prev = [], None
+    for w in plan:
+        sub = arc.slice(w.start_s, w.stop_s)
+        layout, model = wn._layout(sub, w, settings), wn._model(w, settings, "constant")
+        if prev is None:
+            sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
+                           layout=layout)
+        else:
+            prior, _ = sm.arrival_prior(prev, w.start_s)
+            init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+            sol = sm.solve(sub, inertia, settings, model, init, 1.0, prior=prior, layout=layout)
+        assert sol.success, sol.status
+        results.append(wn._result(w, sol, sub, 1.0, True, {}))
+        prev = sol
+    layout = sm.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    batch = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    return results, sm.to_estimate(batch, arc, 1.0, "smoother", {}), batch
+
+
+def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min):
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant")
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    results, eb, batch = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws)
+    assert len(results) == 3
+    last = results[-1]
+    # the last window holds all the information: its parameters are the batch's
+    assert last.k == pytest.approx(batch.k, abs=0.05 * eb.sigma_k)
+    np.testing.assert_allclose(last.dipole.value[0], batch.m_knots[0], atol=0.05 * eb.dipole_Am2.sigma[0].max())
+    for r in results:
+        core = wn._core(r)
+        idx = np.searchsorted(eb.t_s, r.t_s[core] - 1e-6)
+        diff = att.error_angle_rad(r.q[core], eb.q[idx])
+        sig_w = np.sqrt(np.trace(r.cov_att[core], axis1=1, axis2=2))
+        # less data than the batch: the difference has variance P_window - P_batch < P_window
+        assert np.sqrt(np.mean(diff ** 2)) < np.sqrt(np.mean(sig_w ** 2)), r.window
+        assert np.all(sig_w >= 0.9 * eb.sigma_att_rad[idx])            # never more confident than the batch
+    core = wn._core(last)
+    idx = np.searchsorted(eb.t_s, last.t_s[core] - 1e-6)
+    assert np.max(att.error_angle_rad(last.q[core], eb.q[idx]) / eb.sigma_att_rad[idx]) < 0.1
+
+
+def test_a_smoothed_prior_would_be_overconfident(arc_20min):
+    """The arrival cost is the filtered estimate: looser than the previous window's smoothed one."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant")
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    w = wn.plan(arc.t_s, ws, INTERVAL_S)[0]
+    sub = arc.slice(w.start_s, w.stop_s)
+    layout, model = wn._layout(sub, w, settings), wn._model(w, settings, "constant")
+    sol = sm.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
+                   1.0, layout=layout)
+    t_next = w.start_s + ws.length_s - ws.overlap_s
+    _, cov_f = sm.arrival_prior(sol, t_next)
+    A = sm._z0_map(sol, t_next)
+    cov_s = A @ sm.covariance(sol) @ A.T
+    # k and the dipole: the filtered variance (readings before t_next only) exceeds the smoothed one
+    assert cov_f[7, 7] > 2.0 * cov_s[7, 7]
+    assert np.all(np.diag(cov_f)[11:] > np.diag(cov_s)[11:])
+
+
+@pytest.fixture(scope="module")
+def windowed_run(arc_20min, tmp_path_factory):
+    case, arc, truth = arc_20min
+    folder = tmp_path_factory.mktemp("checkpoints")
+    settings = SmootherSettings(dipole="constant")
+    seed = SeedSettings(population=120, generations=40)
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=folder)
+    return est, folder, (arc, inertia, settings, seed, ws), truth
+
+
+def test_windowed_run_is_accurate_continuous_and_covers_every_reading(windowed_run):
+    est, folder, (arc, *_), truth = windowed_run
+    assert est.success and est.stats["n_windows"] == 3 == est.stats["n_windows_accepted"]
+    np.testing.assert_array_equal(est.t_s, arc.t_s)
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    err = att.error_angle_rad(est.q, truth.q[idx])
+    assert np.degrees(np.sqrt(np.mean(err ** 2))) < 0.1
+    assert len(est.stats["seams"]) == 2
+    for s in est.stats["seams"]:
+        assert s["jump_over_sigma"] < 1.0
+    assert len(list(folder.glob("window-*.npz"))) == 3
+
+
+def test_resume_after_a_lost_window_gives_the_same_result(windowed_run, tmp_path):
+    est, folder, args, _ = windowed_run
+    copy = tmp_path / "ck"
+    shutil.copytree(folder, copy)
+    sorted(copy.glob("window-*.npz"))[-1].unlink()          # killed while the last window was being solved
+    again = wn.smooth_windows(*args, checkpoint_dir=copy, resume=True)
+    assert again.stats["resumed_windows"] == 2
+    np.testing.assert_array_equal(again.q, est.q)
+    np.testing.assert_array_equal(again.cov_att_rad2, est.cov_att_rad2)
+    assert again.k == est.k
+    np.testing.assert_array_equal(again.dipole_Am2.value, est.dipole_Am2.value)
+
+
+def test_resume_refuses_checkpoints_of_other_inputs(windowed_run, tmp_path):
+    est, folder, (arc, inertia, settings, seed, ws), _ = windowed_run
+    copy = tmp_path / "ck"
+    shutil.copytree(folder, copy)
+    other = SmootherSettings(dipole="constant", huber_threshold=4.0)
+    with pytest.raises(SmootherError, match="checkpoint of other inputs"):
+        wn.smooth_windows(arc, inertia, other, seed, ws, checkpoint_dir=copy, resume=True)
