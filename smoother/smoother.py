@@ -468,30 +468,34 @@ def covariance(sol: Solution) -> np.ndarray:
     return lu.solve(rhs)[:n]
 
 
-def slot_covariances(sol: Solution, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def slot_covariances(sol: Solution, cov: np.ndarray, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """Attitude-error covariance (R, 3, 3) rad² and rate sigma (R, 3) rad/s at the reading slots.
 
     R readings in layout order (the order of ``sol.layout.reading[reading >= 0]``).
+    The slot states' Jacobian is sparse (a slot depends on its interval's first
+    node and the parameters only), so each chunk costs nnz·n, not R·n².
     """
     prob = sol.problem
     Jx = sp.csr_matrix(prob.jac_xs_fn(sol.w_opt, sol.p_val).sparse())     # (7 M S, n_w)
     M, S = sol.layout.M, sol.layout.S
-    has = (sol.layout.reading >= 0).ravel()
-    slots = np.nonzero(has)[0]
+    slots = np.nonzero((sol.layout.reading >= 0).ravel())[0]
     xs = sol.x_slots.reshape(M * S, 7)
     out_att = np.empty((len(slots), 3, 3))
     out_w = np.empty((len(slots), 3))
-    T = _theta_map(xs[slots, :4])
-    chunk = 256
+    T = _theta_map(xs[slots, :4])                                        # (R, 3, 4)
     for a in range(0, len(slots), chunk):
         sl = slots[a:a + chunk]
-        rows = (sl[:, None] * 7 + np.arange(7)[None, :]).ravel()           # xs is vec'd column-major: (7, M S)
-        Js = Jx[rows].toarray().reshape(len(sl), 7, -1)
-        Jq = np.einsum("rij,rjn->rin", T[a:a + chunk], Js[:, :4])
-        JqC = Jq @ cov
-        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", JqC, Jq)
-        Jw = Js[:, 4:] * 1.0
-        out_w[a:a + chunk] = np.sqrt(np.maximum(np.einsum("rin,nm,rim->ri", Jw, cov, Jw), 0.0))
+        n = len(sl)
+        Jq = Jx[(sl[:, None] * 7 + np.arange(4)[None, :]).ravel()]        # xs is vec'd column-major: (7, M S)
+        Jw = Jx[(sl[:, None] * 7 + 4 + np.arange(3)[None, :]).ravel()]
+        Tb = sp.block_diag(list(T[a:a + chunk]), format="csr")           # (3n, 4n)
+        Jt = Tb @ Jq                                                     # (3n, n_w) sparse
+        JtC = np.asarray((Jt @ cov))                                     # dense (3n, n_w)
+        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", JtC.reshape(n, 3, -1),
+                                         Jt.toarray().reshape(n, 3, -1))
+        JwC = np.asarray(Jw @ cov).reshape(n, 3, -1)
+        out_w[a:a + chunk] = np.sqrt(np.maximum(np.einsum("rin,rin->ri", JwC, Jw.toarray().reshape(n, 3, -1)),
+                                                0.0))
     return out_att, out_w
 
 
