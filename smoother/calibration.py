@@ -43,7 +43,7 @@ from scipy.optimize import least_squares
 from .arc import Arc, noise_sigma_from_data
 from .errors import SmootherError
 
-__all__ = ["ScaleCalibration", "calibrate_scale", "clean_axis"]
+__all__ = ["ScaleCalibration", "BodyField", "autocorrelation_time", "body_field", "calibrate_scale", "clean_axis"]
 
 
 @dataclass(frozen=True)
@@ -156,7 +156,7 @@ def _vectors(arc: Arc, sigma: float, max_gap_factor: float = 2.5):
     return tq[ok], vec[ok], arc.b_gcrf_nT[ok], n_out
 
 
-def _autocorrelation_time(r: np.ndarray) -> float:
+def autocorrelation_time(r: np.ndarray) -> float:
     """Integrated autocorrelation time (samples) of a residual series: 1 + 2 Σ ρ_k up to the first ρ_k <= 0."""
     r = r - r.mean()
     n = len(r)
@@ -199,7 +199,7 @@ def calibrate_scale(arc: Arc, sigma: float | None = None) -> ScaleCalibration:
     p = fit.x
     r = res(p)
     J = fit.jac
-    tau = _autocorrelation_time(r)
+    tau = autocorrelation_time(r)
     s2 = float(np.mean(r * r))
     try:
         cov = np.linalg.inv(J.T @ J) * s2 * tau
@@ -217,3 +217,28 @@ def calibrate_scale(arc: Arc, sigma: float | None = None) -> ScaleCalibration:
         correlation_readings=tau,
         stats={"k_linear": k0, "offsets_linear": c0.tolist(), "nfev": int(fit.nfev), "sigma_used": sigma},
     )
+
+
+@dataclass(frozen=True)
+class BodyField:
+    """The measured field as vectors, body axes, at the reading times covered by all three axes.
+
+    ``t_s`` (M,) s; ``b_body_nT`` (M, 3) ``(y(t) − c) / k`` from the per-axis splines of
+    `calibrate_scale` (outliers dropped); ``b_gcrf_nT`` (M, 3) the model field there.
+    """
+
+    t_s: np.ndarray
+    b_body_nT: np.ndarray
+    b_gcrf_nT: np.ndarray
+
+
+def body_field(arc: Arc, calibration: ScaleCalibration, sigma: float | None = None) -> BodyField:
+    """The body-frame field vectors of an arc, calibrated with ``calibration``'s k and offsets.
+
+    Attitude-independent: the direction ``b̂_body(t)`` fixes two of the attitude's three
+    degrees of freedom at each instant, and its motion gives the body rate (up to the
+    slow turning of the field in GCRF); the blind start of `smoother.ekf` builds on it.
+    """
+    sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
+    t, yv, b_gcrf, _ = _vectors(arc, sigma)
+    return BodyField(t_s=t, b_body_nT=(yv - calibration.offsets) / calibration.k, b_gcrf_nT=b_gcrf)

@@ -73,25 +73,46 @@ class SeedSettings:
 
 @dataclass(frozen=True)
 class EkfSettings:
-    """Table ``[ekf]``: the extended Kalman filter baseline (state q, ω, m_res, ΔB)."""
+    """Table ``[ekf]``: the extended Kalman filter (state q, ω, m_res, ΔB; docs/design/ekf.md)."""
 
-    init: str = _f("seed", "initialisation: seed (the DE search) or blind (identity, zero rate, large covariance)",
+    init: str = _f("seed", "initialisation: seed (the DE search) or blind (no seed: the bank of blind starts)",
                    choices=("seed", "blind"))
     scale: str = _f("calibration", "where k comes from: calibration (attitude-independent) or smoother",
                     choices=("calibration", "smoother"))
     sigma_torque_Nm: float = _f(1e-7, "disturbance-torque noise density, N m / sqrt(Hz)", minimum=0.0)
-    sigma_dipole_Am2: float = _f(3e-4, "dipole random-walk density, A m^2 / sqrt(s)", minimum=0.0)
+    sigma_dipole_Am2: float = _f(3e-4, "dipole random-walk density of the walk model, A m^2 / sqrt(s)", minimum=0.0)
     sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s)", minimum=0.0)
     max_step_s: float = _f(1.0, "longest prediction step, s", minimum=0.0, exclusive_minimum=True)
-    dipole_model: str = _f("walk", "residual dipole: walk (a random walk, the published filter) or panels (the walk "
-                           "plus a dipole per sunlit face proportional to the cosine of the Sun's incidence)",
-                           choices=("walk", "panels"))
+    field_error_nT: float = _f(0.0, "RMS magnitude of the field the IGRF misses (crust beyond degree 13, external "
+                               "fields), nT; > 0 adds it to the state as a Gauss-Markov vector in GCRF",
+                               minimum=0.0)
+    field_error_correlation_s: float = _f(300.0, "correlation time of that field along the orbit, s", minimum=0.0,
+                                          exclusive_minimum=True)
+    dipole_model: str = _f("auto", "process model: walk (random-walk dipole and bias, the published filter), quiet "
+                           "(the same, every density times quiet_factor), panels (plus a dipole per sunlit face "
+                           "proportional to the cosine of the Sun's incidence, and a smoothly drifting rest) or "
+                           "auto (all three run over the whole arc, the likeliest kept)",
+                           choices=("walk", "quiet", "panels", "auto"))
+    quiet_factor: float = _f(0.3, "the quiet model's densities relative to the walk model's", minimum=0.0,
+                             exclusive_minimum=True)
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
-        "outward normals of the faces whose solar-cell currents make a dipole (dipole_model = panels), body axes")
+        "outward normals of the faces whose solar-cell currents make a dipole (panels model), body axes")
     sigma_panel_Am2: float = _f(0.01, "prior 1-sigma of each component of each face's dipole at normal incidence, "
                                 "A m^2", minimum=0.0)
     sigma_panel_walk_Am2: float = _f(1e-6, "random-walk density of the face dipoles, A m^2 / sqrt(s)", minimum=0.0)
+    panels_sigma_dipole_Am2: float = _f(3e-5, "dipole random-walk density of the panels model (the faces carry "
+                                        "the fast part), A m^2 / sqrt(s)", minimum=0.0)
+    panels_sigma_dipole_accel: float = _f(3e-6, "density of the noise driving the panels model's dipole rate, "
+                                          "A m^2 / s^1.5; 0: no rate state", minimum=0.0)
+    panels_sigma_dipole_rate0: float = _f(1e-4, "prior 1-sigma of that dipole rate, A m^2 / s", minimum=0.0)
+    start_bank: str = _f("auto", "starts: auto (the seed, if any, and the blind roll hypotheses compete over "
+                         "burn_in_s by innovation likelihood) or off (the seed alone; blind: the identity)",
+                         choices=("auto", "off"))
+    roll_hypotheses: int = _f(12, "blind starts: rolls about the first measured field direction", minimum=1)
+    rate_window_s: float = _f(30.0, "blind starts: span of the body-field motion the initial rate is fitted to, s",
+                              minimum=0.0, exclusive_minimum=True)
+    burn_in_s: float = _f(600.0, "span over which the starts compete, s", minimum=0.0, exclusive_minimum=True)
 
 
 @dataclass(frozen=True)

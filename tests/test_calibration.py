@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from smoother.calibration import calibrate_scale, clean_axis
+from smoother import attitude as att
+from smoother.calibration import autocorrelation_time, body_field, calibrate_scale, clean_axis
 from smoother.simulator import simulate
 from test_ekf import CLEAN, arc_from_simulation
 
@@ -34,3 +35,27 @@ def test_clean_axis_drops_an_isolated_spike_only():
     y[50] += 100.0
     keep = clean_axis(t, y, 1.0)
     assert not keep[50] and keep.sum() == 199
+
+
+def test_body_field_is_the_true_body_field_on_a_model_consistent_arc():
+    sim = simulate(CLEAN.replace(run={"duration_s": 600.0}))
+    arc = arc_from_simulation(sim)
+    cal = calibrate_scale(arc)
+    bf = body_field(arc, cal)
+    idx = np.searchsorted(sim.t_s, bf.t_s)
+    truth = np.asarray(att.rotate(sim.q[idx], bf.b_gcrf_nT))
+    err = np.linalg.norm(bf.b_body_nT - truth, axis=1)
+    # noise 1 count = 23 nT per reading, smoothed by the splines; the bias error of a 10-min
+    # calibration (sigma_bias) comes on top: 3 sigma of both
+    assert np.median(err) < 3.0 * (np.linalg.norm(cal.sigma_bias_nT) + 23.0)
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", bf.b_body_nT, truth)
+                                       / np.linalg.norm(bf.b_body_nT, axis=1) / np.linalg.norm(truth, axis=1), -1, 1)))
+    assert np.median(ang) < 0.2      # the field direction to a tenth of a degree: what the blind start builds on
+
+
+def test_autocorrelation_time_of_white_and_of_smoothed_noise():
+    rng = np.random.default_rng(2)
+    white = rng.standard_normal(20000)
+    assert autocorrelation_time(white) < 1.2
+    smooth = np.convolve(white, np.ones(10) / 10.0, mode="valid")   # a 10-sample moving average: tau = 10
+    assert 7.0 < autocorrelation_time(smooth) < 13.0

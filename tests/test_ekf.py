@@ -1,8 +1,9 @@
-"""Tests of smoother.ekf: Jacobians from the one physics, convergence, the RTS pass, consistency.
+"""Tests of smoother.ekf: Jacobians from the one physics, convergence, the RTS pass, consistency, the banks.
 
 Synthetic arcs come from `smoother.simulator` with every defect off (noise on):
 the filter's model is then the truth's, so convergence and NEES are tests of
-the filter, not of the tuning.
+the filter, not of the tuning.  The banks (blind starts, the walk/panels model
+choice) are tested for picking the right member where the right member is known.
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ from scipy.stats import chi2
 from smoother import attitude as att
 from smoother import dynamics as dyn
 from smoother.arc import Arc
-from smoother.ekf import B, M, N_ERR, TH, W, difference, ekf_functions, inject, run_ekf
+from smoother.calibration import calibrate_scale
+from smoother.ekf import (B, M, N_ERR, TH, W, Layout, blind_hypotheses, difference, ekf_functions,
+                          filter_bank, filter_forward, filter_model, inject, log_likelihood, panel_dipole, run_ekf,
+                          step_grid)
 from smoother.environment import environment_at
 from smoother.settings import EkfSettings
 from smoother.simulator import Spec, simulate
@@ -55,8 +59,10 @@ def clean_run():
     q0 = att.multiply(att.from_rotvec(np.radians(3.0) * v / np.linalg.norm(v)), sim.q[0])  # a 3-deg seed
     seed = SimpleNamespace(x0=np.concatenate([q0, sim.omega_body_rad_s[0] + np.radians(0.02)]),
                            m_body_Am2=np.zeros(3), c=K_TRUE * (sim.bias_nT[0] + 100.0), t0_s=float(arc.t_s[0]))
-    # process noise small but not zero (the truth has none): the filter should trust the dynamics
-    s = EkfSettings(sigma_torque_Nm=1e-9, sigma_dipole_Am2=1e-6, sigma_bias_nT=0.01)
+    # process noise small but not zero (the truth has none): the filter should trust the dynamics;
+    # the seed alone and the published dipole model: this is the core filter under test
+    s = EkfSettings(sigma_torque_Nm=1e-9, sigma_dipole_Am2=1e-6, sigma_bias_nT=0.01, start_bank="off",
+                    dipole_model="walk")
     filt = run_ekf(arc, INERTIA, s, K_TRUE, seed=seed)
     smooth = run_ekf(arc, INERTIA, s, K_TRUE, seed=seed, rts=True)
     return sim, arc, filt, smooth
@@ -87,7 +93,8 @@ def test_transition_matches_finite_differences_of_the_numpy_rk4():
     b0, b1, r0, r1 = _env(rng)
     dt = 1.0
     fn = ekf_functions(INERTIA)
-    x_next, phi, gam = (a.full() for a in fn.predict(x, dt, b0, b1, r0, r1))
+    sun = np.array([0.6, -0.48, 0.64])
+    x_next, phi, gam = (a.full() for a in fn.predict(x, dt, b0, b1, r0, r1, sun, 1.0, 1.0))
     x_next = x_next.ravel()
 
     def propagate(dx, tau=np.zeros(3)):
@@ -200,6 +207,206 @@ def test_an_outlier_is_gated_out():
     arc = replace(arc, y=y)
     seed = SimpleNamespace(x0=np.concatenate([sim.q[0], sim.omega_body_rad_s[0]]), m_body_Am2=np.zeros(3),
                            c=K_TRUE * sim.bias_nT[0], t0_s=float(arc.t_s[0]))
-    est = run_ekf(arc, INERTIA, EkfSettings(), K_TRUE, seed=seed)
+    est = run_ekf(arc, INERTIA, EkfSettings(start_bank="off", dipole_model="walk"), K_TRUE, seed=seed)
     assert not est.history.used[200]
     assert est.history.used.sum() == arc.n - 1
+
+
+# --------------------------------------------------------------------------- the optional state blocks
+
+FACES = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def test_extended_transition_and_reading_match_finite_differences_of_the_numpy_physics():
+    """Dipole rate, face dipoles and the Gauss-Markov field: Φ and H against the numpy physics."""
+    rng = np.random.default_rng(21)
+    L = Layout(dipole_rate=True, n_faces=len(FACES), field_error=True)
+    base = _random_state(rng)
+    extra = np.concatenate([rng.uniform(-1e-4, 1e-4, 3), rng.uniform(-0.01, 0.01, 3 * len(FACES)),
+                            rng.uniform(-30.0, 30.0, 3)])
+    x = np.concatenate([base, extra])
+    assert len(x) == L.n_nom == 13 + 3 + 12 + 3
+    b0, b1, r0, r1 = _env(rng)
+    sun = np.array([0.36, 0.8, -0.48])
+    lit, dt, decay = 0.7, 1.0, float(np.exp(-1.0 / 300.0))
+    fn = ekf_functions(INERTIA, FACES, L)
+    x_next, phi, gam = (a.full() for a in fn.predict(x, dt, b0, b1, r0, r1, sun, lit, decay))
+    x_next = x_next.ravel()
+    mdot, faces, field = L.nominal(L.mdot), L.nominal(L.faces), L.nominal(L.field)
+
+    def propagate(dx):
+        p = inject(x, dx)
+        m_mid = p[7:10] + 0.5 * dt * p[mdot] + panel_dipole(p[0:4], sun, lit, p[faces], FACES)
+        x7 = dyn.rk4_step(p[:7], dt, m_mid, b0, b1, r0, r1, np.zeros(3), INERTIA)
+        out = p.copy()
+        out[:7] = x7
+        out[:4] /= np.linalg.norm(out[:4])
+        out[7:10] = p[7:10] + dt * p[mdot]
+        out[field] = decay * p[field]
+        return out
+
+    assert np.allclose(x_next, propagate(np.zeros(L.n_err)), atol=1e-12)
+    steps = np.concatenate([np.repeat([1e-5, 1e-7, 1e-5, 1e-2, 1e-7], 3), np.full(3 * len(FACES), 1e-5),
+                            np.full(3, 1e-2)])
+    fd = np.empty((L.n_err, L.n_err))
+    for j in range(L.n_err):
+        e = np.zeros(L.n_err)
+        e[j] = steps[j]
+        fd[:, j] = (difference(propagate(e), x_next) - difference(propagate(-e), x_next)) / (2 * steps[j])
+    # as the base test: truncation ~ h² and rounding ~ 1e-16 / h; the faces' max(0, ·) is smooth here
+    # (no face exactly at the terminator)
+    assert np.allclose(phi, fd, rtol=1e-6, atol=1e-8)
+    assert np.allclose(phi[L.field, L.field], decay * np.eye(3))
+    assert np.allclose(phi[M, L.mdot], dt * np.eye(3))
+
+    # the reading sees the field error: y = k ((A (B + δB))[axis] + ΔB[axis])
+    for axis in range(3):
+        sel = np.eye(3)[axis]
+        h, H = (a.full() for a in fn.measure(x, b0, sel, K_TRUE))
+        H = H.ravel()
+
+        def read(dx):
+            p = inject(x, dx)
+            return dyn.reading(p[:4], b0 + p[field], sel, K_TRUE, p[10:13])
+
+        assert h.item() == pytest.approx(float(read(np.zeros(L.n_err))), abs=1e-9)
+        fdh = np.array([(read(np.eye(L.n_err)[j] * steps[j]) - read(-np.eye(L.n_err)[j] * steps[j]))
+                        / (2 * steps[j]) for j in range(L.n_err)])
+        assert np.allclose(H, fdh, rtol=1e-6, atol=1e-6)
+        assert np.allclose(H[L.field], K_TRUE * att.attitude_matrix(x[:4])[axis])   # ∂/∂δB of k (A δB)[axis]
+
+
+def test_panel_dipole_follows_the_sunlit_cosines_and_vanishes_in_shadow():
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    sun = np.array([0.6, 0.8, 0.0])                  # identity attitude: body = GCRF
+    d = np.arange(12, dtype=float).reshape(4, 3) * 1e-3
+    m = panel_dipole(q, sun, 1.0, d.ravel(), FACES)
+    assert np.allclose(m, 0.6 * d[0] + 0.8 * d[2])   # +x and +y lit, -x and -z not
+    assert np.allclose(panel_dipole(q, sun, 0.0, d.ravel(), FACES), 0.0)
+
+
+# --------------------------------------------------------------------------- banks
+
+
+def test_the_batched_bank_is_the_single_filter_member_by_member(clean_run):
+    sim, arc, _, _ = clean_run
+    s = EkfSettings()
+    model = filter_model(s, "walk")
+    grid = step_grid(arc, s.max_step_s)
+    rng = np.random.default_rng(5)
+    x0 = []
+    for deg in (2.0, 20.0):
+        v = rng.standard_normal(3)
+        q = att.multiply(att.from_rotvec(np.radians(deg) * v / np.linalg.norm(v)), sim.q[0])
+        x0.append(np.concatenate([q, sim.omega_body_rad_s[0], np.zeros(3), sim.bias_nT[0]]))
+    P0 = np.diag(np.repeat([0.1 ** 2, 1e-6, 1e-4, 100.0 ** 2], 3))
+    bank = filter_bank(arc, INERTIA, model, K_TRUE, np.array(x0), np.array([P0, P0]), arc.sigma, grid, 200)
+    for j in range(2):
+        one = filter_forward(arc, INERTIA, model, K_TRUE, x0[j], P0, arc.sigma, grid, 0, 200)
+        assert np.allclose(bank[j].x_filt, one.x_filt, atol=1e-9)
+        assert np.allclose(bank[j].P_filt, one.P_filt, rtol=1e-8, atol=1e-14)
+        assert log_likelihood(bank[j]) == pytest.approx(log_likelihood(one), abs=1e-6)
+
+
+def test_a_continued_history_is_the_uninterrupted_one(clean_run):
+    sim, arc, _, _ = clean_run
+    s = EkfSettings()
+    model, grid = filter_model(s, "walk"), step_grid(arc, s.max_step_s)
+    x0 = np.concatenate([sim.q[0], sim.omega_body_rad_s[0], np.zeros(3), sim.bias_nT[0]])
+    P0 = np.diag(np.repeat([0.01 ** 2, 1e-8, 1e-4, 100.0 ** 2], 3))
+    whole = filter_forward(arc, INERTIA, model, K_TRUE, x0, P0, arc.sigma, grid, 0, 150)
+    first = filter_forward(arc, INERTIA, model, K_TRUE, x0, P0, arc.sigma, grid, 0, 80)
+    rest = filter_forward(arc, INERTIA, model, K_TRUE, first.x_filt[-1], first.P_filt[-1], arc.sigma, grid, 80, 150)
+    assert np.allclose(np.concatenate([first.x_filt, rest.x_filt]), whole.x_filt, atol=1e-12)
+
+
+def test_the_bank_prefers_the_start_in_the_right_basin(clean_run):
+    """A start 90 deg off about the field (it fits the field direction just as well) loses on likelihood."""
+    sim, arc, _, _ = clean_run
+    s = EkfSettings()
+    model, grid = filter_model(s, "walk"), step_grid(arc, s.max_step_s)
+    b_body = np.asarray(att.rotate(sim.q[0], arc.b_gcrf_nT[0]))
+    u = b_body / np.linalg.norm(b_body)
+    P0 = np.diag(np.repeat([np.radians(10.0) ** 2, np.radians(0.05) ** 2, 0.02 ** 2, 100.0 ** 2], 3))
+    starts = []
+    for roll_deg in (4.0, 90.0):
+        q = att.multiply(att.from_rotvec(np.radians(roll_deg) * u), sim.q[0])
+        starts.append(np.concatenate([q, sim.omega_body_rad_s[0], np.zeros(3), sim.bias_nT[0] + 50.0]))
+    bank = filter_bank(arc, INERTIA, model, K_TRUE, np.array(starts), np.array([P0, P0]), arc.sigma, grid, 400)
+    ll = [log_likelihood(h, start=200) for h in bank]
+    assert ll[0] > ll[1] + 10.0
+    err = np.degrees(att.error_angle_rad(bank[0].x_filt[-1, :4], sim.q[399]))
+    assert err < 1.0
+
+
+def test_blind_hypotheses_bracket_the_truth(clean_run):
+    sim, arc, _, _ = clean_run
+    cal = calibrate_scale(arc)
+    s = EkfSettings()
+    hyps = blind_hypotheses(arc, cal, cal.k, INERTIA, s)
+    assert len(hyps) == s.roll_hypotheses
+    err = np.array([np.degrees(att.error_angle_rad(h.x0[:4], sim.q[0])) for h in hyps])
+    # the field direction fixes two angles: the nearest roll is within half the spacing (plus a little)
+    assert err.min() < 180.0 / s.roll_hypotheses + 2.0
+    near = hyps[int(np.argmin(err))]
+    dw = near.x0[4:7] - sim.omega_body_rad_s[0]
+    assert np.degrees(np.linalg.norm(dw)) < 0.1
+    assert np.all(np.abs(dw) < 4.0 * np.sqrt(np.diag(near.P0)[W]))      # inside its own sigma
+    for h in hyps:
+        assert np.allclose(np.linalg.norm(h.x0[:4]), 1.0) and np.all(np.linalg.eigvalsh(h.P0) > 0)
+
+
+@pytest.fixture(scope="module")
+def blind_run():
+    sim = simulate(CLEAN.replace(run={"duration_s": 900.0, "seed": 7}, initial={"random": True,
+                                                                                 "max_rate_deg_s": 2.0}))
+    arc = arc_from_simulation(sim)
+    est = run_ekf(arc, INERTIA, EkfSettings(burn_in_s=400.0, dipole_model="walk"), calibrate_scale(arc))
+    return sim, arc, est
+
+
+def test_a_blind_start_converges_on_a_model_consistent_arc(blind_run):
+    sim, arc, est = blind_run
+    assert est.stats["start"].startswith("roll") and len(est.stats["start_log_likelihood"]) == 12
+    err = np.degrees(att.error_angle_rad(est.q, sim.q))
+    assert np.max(err[arc.t_s > 600.0]) < 1.0
+    assert est.success
+
+
+def test_the_seed_keeps_its_place_when_it_is_right(clean_run):
+    sim, arc, _, _ = clean_run
+    seed = SimpleNamespace(x0=np.concatenate([sim.q[0], sim.omega_body_rad_s[0]]), m_body_Am2=np.zeros(3),
+                           c=K_TRUE * sim.bias_nT[0], t0_s=float(arc.t_s[0]))
+    est = run_ekf(arc.slice(0.0, 400.0), INERTIA, EkfSettings(burn_in_s=300.0, dipole_model="walk"), K_TRUE,
+                  seed=seed)
+    assert est.stats["start"] == "seed"
+    assert "seed" in est.stats["start_log_likelihood"] and len(est.stats["start_log_likelihood"]) == 13
+
+
+def test_a_diverged_filter_is_reported_not_raised():
+    sim = simulate(CLEAN.replace(run={"duration_s": 120.0}))
+    arc = arc_from_simulation(sim)
+    seed = SimpleNamespace(x0=np.concatenate([sim.q[0], [np.nan, 0.0, 0.0]]), m_body_Am2=np.zeros(3),
+                           c=K_TRUE * sim.bias_nT[0], t0_s=float(arc.t_s[0]))
+    est = run_ekf(arc, INERTIA, EkfSettings(start_bank="off", dipole_model="walk"), K_TRUE, seed=seed, rts=True)
+    assert est.status == "diverged" and not est.success
+
+
+@pytest.mark.slow
+def test_auto_picks_the_panel_model_when_panel_currents_move_the_dipole():
+    """1 h with sunlit panel dipoles (cube faces) and nothing else: the panel model is likelier and better."""
+    spec = CLEAN.replace(run={"duration_s": 3600.0, "seed": 20240222},
+                         initial={"q": (-0.1764, 0.7292, -0.6572, 0.0728), "omega_deg_s": (0.12, -0.08, 1.5)},
+                         dipole={"enabled": True, "variation_fraction": 0.0, "panel_Am2": 0.01})
+    sim = simulate(spec)
+    arc = arc_from_simulation(sim)
+    seed = SimpleNamespace(x0=np.concatenate([sim.q[0], sim.omega_body_rad_s[0]]), m_body_Am2=sim.dipole_Am2[0],
+                           c=K_TRUE * sim.bias_nT[0], t0_s=float(arc.t_s[0]))
+    est = run_ekf(arc, INERTIA, EkfSettings(start_bank="off"), K_TRUE, seed=seed)
+    lls = est.stats["model_log_likelihood"]
+    assert est.stats["model"] == "panels" and lls["panels"] > lls["walk"]
+    walk = run_ekf(arc, INERTIA, EkfSettings(start_bank="off", dipole_model="walk"), K_TRUE, seed=seed)
+    late = arc.t_s > 300.0
+    e = {n: np.sqrt(np.mean(np.degrees(att.error_angle_rad(r.q, sim.q))[late] ** 2)) for n, r in
+         (("panels", est), ("walk", walk))}
+    assert e["panels"] < e["walk"]
