@@ -114,9 +114,11 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
-    """Make the report of a case's runs."""
-    make_report = _lazy("smoother.report", "make_report")
-    result = make_report(_case_file(args.case), args.out)
+    """Make the report of a case's runs, or the page of a sweep (a sweep file or a sweep's output folder)."""
+    if _lazy("smoother.sweep_report", "is_sweep_path")(args.case):
+        result = _lazy("smoother.sweep_report", "make_sweep_report")(args.case, args.out)
+    else:
+        result = _lazy("smoother.report", "make_report")(_case_file(args.case), args.out)
     if result is not None:
         print(f"wrote {result}")
     return 0
@@ -125,7 +127,8 @@ def cmd_report(args) -> int:
 def cmd_sweep(args) -> int:
     """Run a sweep (grid or Monte Carlo) described by a sweep file."""
     run_sweep = _lazy("smoother.sweep", "run_sweep")
-    result = run_sweep(args.sweep, out_dir=args.out, scheduler=args.scheduler, workers=args.workers)
+    result = run_sweep(args.sweep, out_dir=args.out, scheduler=args.scheduler, workers=args.workers,
+                       draws=args.draws)
     if result is not None:
         print(f"wrote {result}")
     return 0
@@ -201,16 +204,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoints")
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("report", help="make the report of a case's runs")
-    s.add_argument("case", metavar="CASE", help="the case file (or its folder)")
+    s = sub.add_parser("report", help="make the report of a case's runs, or of a sweep")
+    s.add_argument("case", metavar="CASE", help="the case file (or its folder), a sweep file or a sweep's output "
+                   "folder")
     s.add_argument("--out", metavar="DIR", default=None, help="output folder of the report")
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sweep", help="run a grid or Monte Carlo sweep")
-    s.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file")
-    s.add_argument("--out", metavar="DIR", default=None, help="output folder")
-    s.add_argument("--scheduler", metavar="ADDRESS", default=None, help="address of a dask scheduler")
-    s.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes")
+    s.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (format: docs/sweeps.md)")
+    s.add_argument("--out", metavar="DIR", default=None,
+                   help="output folder (default: out/<name> next to the sweep file); a rerun skips the runs done")
+    s.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="address of a running Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a local cluster)")
+    s.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per core; 0: no Dask, this process)")
+    s.add_argument("--draws", type=int, default=None, metavar="N",
+                   help="run only the first N Monte Carlo draws (a later run with more resumes from them)")
     s.set_defaults(func=cmd_sweep)
 
     s = sub.add_parser("settings", help="print every settings table with its defaults and docs")
