@@ -209,7 +209,7 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     z[:, 6:9] = np.clip(z[:, 6:9], -settings.max_dipole_Am2, settings.max_dipole_Am2)
     n_eval += 21 * len(z) * 10
     order = np.argsort(c)
-    z, c = z[order], c[order]
+    z, c = _distinct_polished(z[order], c[order])
     if progress is not None:
         progress("polish", int(settings.subarc_s), float(c[0]))
     part, pr, L = sub, prop, settings.subarc_s
@@ -219,6 +219,30 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     return SeedResult(t0_s=float(t0), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(rss[0]),
                       rms=float(np.sqrt(rss[0] / part.n)), history=history, candidates=z,
                       wall_s=time.perf_counter() - t_start, evaluations=n_eval, covered_s=float(L))
+
+
+def _distinct_polished(z: np.ndarray, c: np.ndarray, angle_deg: float = 2.0,
+                       rate_deg_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Drop polished candidates (sorted best first) that landed in a better one's minimum.
+
+    Distinct DE members often polish into the same local minimum; trying each
+    of them again would spend every re-seed on one wrong basin.  Two
+    candidates are the same when their initial attitudes differ by less than
+    ``angle_deg`` and their rates by less than ``rate_deg_s`` per axis.
+    """
+    x0, _ = decode(z)
+    keep: list[int] = []
+    for i in range(len(z)):
+        same = False
+        for j in keep:
+            dot = abs(float(np.dot(x0[i, :4], x0[j, :4])))
+            angle = np.degrees(2.0 * np.arccos(min(1.0, dot)))
+            if angle < angle_deg and np.max(np.abs(np.degrees(x0[i, 4:] - x0[j, 4:]))) < rate_deg_s:
+                same = True
+                break
+        if not same:
+            keep.append(i)
+    return z[keep], c[keep]
 
 
 def seed_from_candidate(z: np.ndarray, arc: Arc, inertia: dyn.Inertia, covered_s: float,

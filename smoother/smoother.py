@@ -26,6 +26,7 @@ Gauss-Newton (``JᵀJ``) by default, exact on request.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -37,6 +38,7 @@ import scipy.sparse.linalg as spla
 from . import attitude as att
 from . import dynamics as dyn
 from .arc import Arc
+from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings
 
@@ -137,7 +139,14 @@ def _pseudo_huber_root(r, delta):
 
 @dataclass
 class _Problem:
-    """One built NLP (a shape) with its solver and helper functions."""
+    """One built NLP (a shape) with its solver and helper functions.
+
+    ``residual_fn``, ``slots_fn`` and ``g_fn`` take the unlifted unknowns w
+    and the parameters; `jac_e`, `jac_g` and `jac_xs` give the Jacobians
+    with respect to w as scipy sparse matrices, built on first use (the
+    continuation's intermediate stages never need them) by the chain rule
+    through the lifted space, where they are block-structured and cheap.
+    """
 
     solver: ca.Function
     n_w: int
@@ -145,14 +154,40 @@ class _Problem:
     index: dict
     residual_fn: ca.Function
     slots_fn: ca.Function
-    jac_e_fn: ca.Function
-    jac_g_fn: ca.Function
-    jac_xs_fn: ca.Function
     g_fn: ca.Function
+    expand_fn: ca.Function
     pnames: list
     pshapes: list
+    symbols: dict = field(default_factory=dict, repr=False)
     cost_history: list = field(default_factory=list)
     build_s: float = 0.0
+    _lazy: dict = field(default_factory=dict, repr=False)
+
+    def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix:
+        sym = self.symbols
+        if name not in self._lazy:
+            expr = {"e": sym["E"], "g": sym["g_core"], "xs": ca.vec(sym["xs"])}[name]
+            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["wfull"], sym["p"]],
+                                           [ca.jacobian(expr, sym["wfull"])])
+        if "expand" not in self._lazy:
+            self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
+                                               [ca.jacobian(sym["wfull_of_w"], sym["w"])])
+        wf = self.expand_fn(w, p)
+        Jf = sp.csc_matrix(self._lazy[name](wf, p).sparse())
+        D = sp.csc_matrix(self._lazy["expand"](w, p).sparse())
+        return (Jf @ D).tocsc()
+
+    def jac_e(self, w, p) -> sp.csc_matrix:
+        """Jacobian of the stacked residuals E (objective 0.5 |E|²) with respect to w."""
+        return self._chain("e", w, p)
+
+    def jac_g(self, w, p) -> sp.csc_matrix:
+        """Jacobian of the continuity and norm constraints with respect to w."""
+        return self._chain("g", w, p)
+
+    def jac_xs(self, w, p) -> sp.csc_matrix:
+        """Jacobian of the slot states (vec of (7, M S)) with respect to w."""
+        return self._chain("xs", w, p)
 
 
 _SOLVERS: dict = {}
@@ -187,11 +222,38 @@ def _interval_function(inertia: dyn.Inertia, S: int) -> ca.Function:
                        [x, ca.vertcat(*es), ca.horzcat(*xs)])
 
 
+def eval_threads() -> int:
+    """Threads evaluating the shooting intervals: ``SMOOTHER_THREADS``, else min(2, cores).
+
+    Measured on a 1-h arc on 2 cores: 2 threads cut the solve from 6.5 to
+    4.5 s.  Sweeps running one worker process per core set it to 1.
+    """
+    v = os.environ.get("SMOOTHER_THREADS", "").strip()
+    if v:
+        try:
+            return max(1, int(v))
+        except ValueError:
+            raise SmootherError(f"SMOOTHER_THREADS={v!r} is not a whole number") from None
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
-           dipole_on: bool) -> _Problem:
-    """Build the NLP of one shape; everything data-dependent is a parameter."""
+           dipole_on: bool, threads: int = 1) -> _Problem:
+    """Build the NLP of one shape; everything data-dependent is a parameter.
+
+    The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
+    interval gets its own copy of k and of the offsets and dipole its hat
+    weights give it, tied to w by linear equality constraints.  The
+    intervals then depend on their own variables only, so the Jacobian and
+    Gauss-Newton Hessian are block-structured and CasADi colours them with
+    ~20 directions instead of one per global unknown (measured on a 1-h arc:
+    jac_g 0.8 s -> see docs/design/smoother.md).  Every function of the
+    solution (residuals, slots, Jacobians for the covariance) takes the
+    unlifted w; the solver's vector is w followed by the copies.
+    """
     t0 = time.perf_counter()
-    F = _interval_function(inertia, S).map(M)
+    F = _interval_function(inertia, S).map(M, "thread", threads) if threads > 1 else \
+        _interval_function(inertia, S).map(M)
     X = ca.MX.sym("X", 7, M + 1)
     ks = ca.MX.sym("k_s")
     C = ca.MX.sym("C", 3, nc)
@@ -199,6 +261,12 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     Tq = ca.MX.sym("T", 3, M) if torque else ca.MX(3, 0)
     parts = [ca.vec(X), ks, ca.vec(C)] + ([ca.vec(Md)] if dipole_on else []) + ([ca.vec(Tq)] if torque else [])
     wvec = ca.vertcat(*parts)
+    # the per-interval copies (scaled like their originals)
+    Kl = ca.MX.sym("K_l", 1, M)
+    Cl = ca.MX.sym("C_l", 3, M)
+    Ml = ca.MX.sym("M_l", 3, M) if dipole_on else ca.MX(3, 0)
+    lifted = ca.vertcat(ca.vec(Kl), ca.vec(Cl), *([ca.vec(Ml)] if dipole_on else []))
+    wfull = ca.vertcat(wvec, lifted)
     # parameters
     P = {
         "dt": ca.MX.sym("dt", S, M), "b": ca.MX.sym("b", 3, (S + 1) * M), "r": ca.MX.sym("r", 3, (S + 1) * M),
@@ -216,11 +284,15 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     k = P["k_ref"] * ks
     w_unscale = ca.diag(ca.DM([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S]))
     Xphys = ca.mtimes(w_unscale, X)
-    c_int = C_SCALE * ca.mtimes(C, P["Wc"].T)                       # (3, M)
-    m_int = M_SCALE_AM2 * ca.mtimes(Md, P["Wm"].T) if dipole_on else ca.MX.zeros(3, M)
+    # what the copies must equal
+    Kl_of_w = ca.repmat(ks, 1, M)
+    Cl_of_w = ca.mtimes(C, P["Wc"].T)                                # (3, M), scaled
+    Ml_of_w = ca.mtimes(Md, P["Wm"].T) if dipole_on else ca.MX(3, 0)
+    lifted_of_w = ca.vertcat(ca.vec(Kl_of_w), ca.vec(Cl_of_w), *([ca.vec(Ml_of_w)] if dipole_on else []))
+    g_lift = lifted - lifted_of_w
+    m_int = M_SCALE_AM2 * Ml if dipole_on else ca.MX.zeros(3, M)
     tau_int = Tq * P["prior_tau"] if torque else ca.MX.zeros(3, M)
-    k_row = ca.repmat(k, 1, M)
-    x_end, e_raw, xs = F(Xphys[:, :M], m_int, tau_int, k_row, c_int, P["dt"],
+    x_end, e_raw, xs = F(Xphys[:, :M], m_int, tau_int, P["k_ref"] * Kl, C_SCALE * Cl, P["dt"],
                          P["b"], P["r"], P["oh"], P["y"], P["w"])
     r_norm = ca.vec(e_raw) / P["sigma"]
     e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
@@ -239,17 +311,18 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     f = 0.5 * ca.sumsqr(E)
     g_cont = ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:])
     g_norm = ca.sumsqr(X[:4, 0]) - 1.0
-    g = ca.vertcat(g_cont, g_norm)
-    nlp = {"x": wvec, "p": pvec, "f": f, "g": g}
+    g_core = ca.vertcat(g_cont, g_norm)
+    g = ca.vertcat(g_core, g_lift)
+    nlp = {"x": wfull, "p": pvec, "f": f, "g": g}
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
             "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
             "ipopt.linear_solver": "mumps", "error_on_fail": False}
     if settings.hessian == "gauss-newton":
-        J = ca.jacobian(E, wvec)
+        J = ca.jacobian(E, wfull)
         sig = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", g.shape[0])
         H = ca.triu(sig * ca.mtimes(J.T, J))
-        opts["hess_lag"] = ca.Function("nlp_hess_l", [wvec, pvec, sig, lam_g], [H],
+        opts["hess_lag"] = ca.Function("nlp_hess_l", [wfull, pvec, sig, lam_g], [H],
                                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     history: list = []
     solver = ca.nlpsol("smoother", "ipopt", nlp, opts)
@@ -259,15 +332,20 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
                        ("T", 3 * M if torque else 0)]:
         index[name] = slice(o, o + size)
         o += size
+    # functions of the unlifted w: the copies substituted by what they equal
+    core = ca.Function("core", [wfull, pvec], [ca.vec(e_raw), E, xs, g_core])
+    wfull_of_w = ca.vertcat(wvec, lifted_of_w)
+    expand = ca.Function("expand", [wvec, pvec], [wfull_of_w])
+    e_u, E_u, xs_u, g_u = core(wfull_of_w, pvec)
     prob = _Problem(
-        solver=solver, n_w=int(wvec.shape[0]), n_g=int(g.shape[0]), index=index,
-        residual_fn=ca.Function("residual", [wvec, pvec], [ca.vec(e_raw), E]),
-        slots_fn=ca.Function("slots", [wvec, pvec], [xs]),
-        jac_e_fn=ca.Function("jac_e", [wvec, pvec], [ca.jacobian(E, wvec)]),
-        jac_g_fn=ca.Function("jac_g", [wvec, pvec], [ca.jacobian(g, wvec)]),
-        jac_xs_fn=ca.Function("jac_xs", [wvec, pvec], [ca.jacobian(ca.vec(xs), wvec)]),
-        g_fn=ca.Function("g", [wvec, pvec], [g]),
+        solver=solver, n_w=int(wvec.shape[0]), n_g=int(g_core.shape[0]), index=index,
+        residual_fn=ca.Function("residual", [wvec, pvec], [e_u, E_u]),
+        slots_fn=ca.Function("slots", [wvec, pvec], [xs_u]),
+        g_fn=ca.Function("g", [wvec, pvec], [g_u]),
+        expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P],
+        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "g_core": g_core,
+                 "xs": xs},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
@@ -279,10 +357,10 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     dipole_on = model.dipole != "none"
     nm = len(model.dipole_knots_s) if dipole_on else 0
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-           settings.robust, settings.hessian, settings.max_iter, dipole_on)
+           settings.robust, settings.hessian, settings.max_iter, dipole_on, eval_threads())
     if key not in _SOLVERS:
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-                               settings, dipole_on)
+                               settings, dipole_on, threads=key[-1])
     return _SOLVERS[key]
 
 
@@ -409,15 +487,15 @@ def solve(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, model: Mod
     k_ref = float(init.k)
     prior = prior or Prior()
     p = _parameters(prob, arc, layout, model, settings, sigma, k_ref, prior)
-    w0 = _pack(prob, init, k_ref, model, layout.M)
-    lbx = -np.inf * np.ones(prob.n_w)
-    ubx = np.inf * np.ones(prob.n_w)
+    w0 = np.array(prob.expand_fn(_pack(prob, init, k_ref, model, layout.M), p)).ravel()
+    lbx = -np.inf * np.ones(len(w0))
+    ubx = np.inf * np.ones(len(w0))
     lbx[prob.index["k"]] = 1e-3
     t0 = time.perf_counter()
     sol = prob.solver(x0=w0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
     solve_s = time.perf_counter() - t0
     stats = prob.solver.stats()
-    w = np.array(sol["x"]).ravel()
+    w = np.array(sol["x"]).ravel()[:prob.n_w]
     return _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s)
 
 
@@ -457,8 +535,8 @@ def covariance(sol: Solution) -> np.ndarray:
     of the continuity and norm constraints.  The readings' σ is already inside E.
     """
     prob = sol.problem
-    J = sp.csc_matrix(prob.jac_e_fn(sol.w_opt, sol.p_val).sparse())
-    G = sp.csc_matrix(prob.jac_g_fn(sol.w_opt, sol.p_val).sparse())
+    J = prob.jac_e(sol.w_opt, sol.p_val)
+    G = prob.jac_g(sol.w_opt, sol.p_val)
     H = (J.T @ J).tocsc()
     n, m = H.shape[0], G.shape[0]
     K = sp.bmat([[H, G.T], [G, None]], format="csc")
@@ -476,7 +554,7 @@ def slot_covariances(sol: Solution, cov: np.ndarray, chunk: int = 1024) -> tuple
     node and the parameters only), so each chunk costs nnz·n, not R·n².
     """
     prob = sol.problem
-    Jx = sp.csr_matrix(prob.jac_xs_fn(sol.w_opt, sol.p_val).sparse())     # (7 M S, n_w)
+    Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w)
     M, S = sol.layout.M, sol.layout.S
     slots = np.nonzero((sol.layout.reading >= 0).ravel())[0]
     xs = sol.x_slots.reshape(M * S, 7)
@@ -621,9 +699,9 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     w_sl = _p_slice(prob, "w")
     late = (sol.layout.slot_t_s >= t_s - 1e-9).ravel()        # the (S, M) F-order vec = (M, S) C-order
     p[w_sl][late] = 0.0
-    J = sp.csc_matrix(prob.jac_e_fn(sol.w_opt, p).sparse())
+    J = prob.jac_e(sol.w_opt, p)
     _, E = prob.residual_fn(sol.w_opt, p)
-    G = sp.csc_matrix(prob.jac_g_fn(sol.w_opt, p).sparse())
+    G = prob.jac_g(sol.w_opt, p)
     g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
     H = (J.T @ J).tocsc()
     n, m = H.shape[0], G.shape[0]

@@ -103,25 +103,39 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
 
 
-def test_casadi_jacobian_matches_finite_differences(short_case):
+@pytest.mark.parametrize("knotted", [False, True], ids=["constant", "knotted-bias-and-dipole"])
+def test_casadi_jacobians_match_finite_differences(short_case, knotted):
+    """Residual, constraint and slot-state Jacobians (chained through the lifted copies) against central differences."""
     case, arc, truth = short_case
-    settings = SmootherSettings(robust="huber", dipole="constant")
+    if knotted:
+        settings = SmootherSettings(robust="huber", dipole="linear", dipole_knot_s=40.0, bias="linear",
+                                    bias_knot_s=40.0)
+    else:
+        settings = SmootherSettings(robust="huber", dipole="constant")
     sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
     layout = sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s)
-    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
+    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], settings.dipole)
+    assert (len(model.dipole_knots_s) > 2 and len(model.bias_knots_s) > 2) == knotted
     prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
     init = _truth_initial(sub, truth, layout, model)
     p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
     w = sm._pack(prob, init, init.k, model, layout.M) + 1e-3 * np.random.default_rng(0).standard_normal(prob.n_w)
-    J = np.array(prob.jac_e_fn(w, p))
+    jacobians = {
+        "E": (prob.jac_e(w, p).toarray(), lambda v: np.array(prob.residual_fn(v, p)[1]).ravel()),
+        "g": (prob.jac_g(w, p).toarray(), lambda v: np.array(prob.g_fn(v, p)).ravel()),
+        "xs": (prob.jac_xs(w, p).toarray(), lambda v: np.array(prob.slots_fn(v, p)).ravel(order="F")),
+    }
     rng = np.random.default_rng(1)
-    for col in rng.choice(prob.n_w, size=12, replace=False):
-        h = 1e-6
-        wp, wm = w.copy(), w.copy()
-        wp[col] += h
-        wm[col] -= h
-        fd = (np.array(prob.residual_fn(wp, p)[1]).ravel() - np.array(prob.residual_fn(wm, p)[1]).ravel()) / (2 * h)
-        assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    globals_ = np.arange(prob.index["k"].start, prob.index["Md"].stop)     # k, every offset and dipole knot
+    cols = np.concatenate([rng.choice(prob.index["X"].stop, size=8, replace=False), globals_])
+    for name, (J, fun) in jacobians.items():
+        for col in cols:
+            h = 1e-6
+            wp, wm = w.copy(), w.copy()
+            wp[col] += h
+            wm[col] -= h
+            fd = (fun(wp) - fun(wm)) / (2 * h)
+            assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
 
 
 def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
@@ -157,3 +171,16 @@ def test_non_positive_intervals_are_one_line_errors(tmp_path, short_case, key, v
         load_case(bad)
     msg = str(info.value)
     assert key in msg and "bad.toml" in msg and "\n" not in msg
+
+
+def test_polished_seed_candidates_in_one_minimum_count_once():
+    """Re-seeds must not be spent on candidates that polished into the same basin."""
+    from smoother.seed import _distinct_polished
+
+    base = np.array([0.3, -0.2, 0.1, 0.5, 0.2, -0.4, 0.0, 0.0, 0.0])
+    near = base + np.array([1e-3, 0, 0, 0.01, 0, 0, 0.05, 0, 0])          # 0.06 deg, 0.01 deg/s: the same
+    turned = base + np.array([0.2, 0, 0, 0, 0, 0, 0, 0, 0])               # ~11 deg off: another minimum
+    spun = base + np.array([0, 0, 0, 0.3, 0, 0, 0, 0, 0])                 # 0.3 deg/s off: another minimum
+    z, c = _distinct_polished(np.stack([base, near, turned, spun]), np.array([1.0, 1.1, 2.0, 3.0]))
+    assert np.allclose(c, [1.0, 2.0, 3.0])
+    assert np.allclose(z[1], turned) and np.allclose(z[2], spun)
