@@ -25,21 +25,29 @@ class SmootherSettings:
     shooting_interval_s: float = _f(20.0, "spacing of the shooting nodes, s", minimum=0.0, exclusive_minimum=True)
     max_step_s: float = _f(2.0, "longest integrator step inside a shooting interval, s", minimum=0.0,
                            exclusive_minimum=True)
-    dipole: str = _f("auto", "residual dipole model: none, constant, linear (piecewise linear in time) or auto "
-                     "(chosen from held-out readings)", choices=("auto", "none", "constant", "linear"))
-    dipole_knot_s: float = _f(300.0, "spacing of the dipole knots when dipole = linear, s", minimum=0.0,
+    dipole: str = _f("auto", "residual dipole model: none, constant, linear (piecewise linear in time, a random "
+                     "walk between knots) or auto (linear when the arc holds two knot spacings, else constant)",
+                     choices=("auto", "none", "constant", "linear"))
+    dipole_knot_s: float = _f(60.0, "spacing of the dipole knots when dipole = linear, s", minimum=0.0,
                               exclusive_minimum=True)
-    dipole_rate_sigma_Am2_per_s: float = _f(1e-4, "smoothness prior: 1-sigma change of the dipole per second "
-                                            "between knots, A m^2/s", minimum=0.0, exclusive_minimum=True)
-    bias: str = _f("constant", "bias model: constant or linear (piecewise linear with a random-walk prior, knots as "
-                   "the dipole; constant on arcs shorter than two knot spacings)",
-                   choices=("constant", "linear"))
-    bias_knot_s: float = _f(120.0, "spacing of the bias knots when bias = linear, s", minimum=0.0,
+    sigma_dipole_Am2: float = _f(3e-4, "dipole random-walk density, A m^2 / sqrt(s): the prior 1-sigma change "
+                                 "between knots is this times sqrt(spacing) (same meaning and default as [ekf])",
+                                 minimum=0.0, exclusive_minimum=True)
+    bias: str = _f("linear", "bias model: constant or linear (piecewise linear, a random walk between knots; "
+                   "constant on arcs shorter than two knot spacings)", choices=("constant", "linear"))
+    bias_knot_s: float = _f(60.0, "spacing of the bias knots when bias = linear, s", minimum=0.0,
                             exclusive_minimum=True)
-    bias_rate_sigma_nT_per_s: float = _f(0.5, "smoothness prior of a drifting bias, nT/s", minimum=0.0,
-                                         exclusive_minimum=True)
-    torque_noise_Nm: float = _f(0.0, "1-sigma of a constant process-noise torque per shooting interval, N m; "
-                                "0 switches it off", minimum=0.0)
+    sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s) (same meaning and default as [ekf])",
+                              minimum=0.0, exclusive_minimum=True)
+    sigma_torque_Nm: float = _f(1e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
+                                "interval gets a constant torque of prior 1-sigma density / sqrt(interval) "
+                                "(same meaning and default as [ekf]); 0 switches it off", minimum=0.0)
+    rigid_check: bool = _f(True, "after the solve, refit with the rigid model (constant bias, no process torque, "
+                           "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
+                           "consistent with white noise (within 4 sqrt(2/n) of 1): the readings then hold "
+                           "nothing the random walks must explain")
+    rigid_dipole_knot_s: float = _f(300.0, "dipole knot spacing of the rigid model, s", minimum=0.0,
+                                    exclusive_minimum=True)
     robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))
     huber_threshold: float = _f(3.0, "Huber threshold in units of the noise sigma", minimum=0.0,
                                 exclusive_minimum=True)

@@ -448,12 +448,12 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     Wc = hat_weights(mid, model.bias_knots_s)
     Wm = hat_weights(mid, model.dipole_knots_s) if model.dipole != "none" else np.zeros((M, 1))
     dkc = np.diff(model.bias_knots_s)
-    prior_c = settings.bias_rate_sigma_nT_per_s * k_ref * np.sqrt(np.maximum(dkc, 1e-9)) if len(dkc) else np.zeros(0)
+    prior_c = settings.sigma_bias_nT * k_ref * np.sqrt(np.maximum(dkc, 1e-9)) if len(dkc) else np.zeros(0)
     dkm = np.diff(model.dipole_knots_s) if model.dipole == "linear" else np.zeros(0)
-    prior_m = settings.dipole_rate_sigma_Am2_per_s * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
+    prior_m = settings.sigma_dipole_Am2 * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
     if model.dipole != "none" and len(model.dipole_knots_s) > 1 and len(prior_m) == 0:
         prior_m = np.full(len(model.dipole_knots_s) - 1, 1.0)
-    tau_sigma = settings.torque_noise_Nm
+    tau_sigma = settings.sigma_torque_Nm / np.sqrt(settings.shooting_interval_s)
     vals = {
         "dt": layout.dt_s.T, "b": b.reshape(-1, 3).T, "r": r.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
         "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
@@ -617,7 +617,7 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     long_enough = (t1_s - t0_s) >= 2 * settings.bias_knot_s
     bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
-    return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.torque_noise_Nm > 0)
+    return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0)
 
 
 def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
@@ -899,6 +899,13 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
     sol, chi2r, rank = best
     accepted = chi2r <= settings.chi2_accept and not rank[0]
+    choice = None
+    if accepted and settings.rigid_check:
+        sol, chi2r, choice = _rigid_check(sol, chi2r, arc, inertia, settings, sigma)
+        if choice["chosen"] == "rigid":
+            events.append(f"rigid model kept: robust chi2/n {choice['rigid_chi2_robust']:.3g} is white noise "
+                          f"(limit {choice['limit']:.3g}); the random-walk model gave "
+                          f"{choice['flexible_chi2_robust']:.3g}")
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
         "n_readings": int(np.sum(sol.layout.reading >= 0)),
@@ -907,12 +914,58 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
         "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
-        "accepted": accepted,
+        "accepted": accepted, "model_choice": choice,
     }
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+def rigid_settings(settings: SmootherSettings) -> SmootherSettings:
+    """The rigid model: constant bias, no process torque, dipole knots every ``rigid_dipole_knot_s``."""
+    return dataclasses.replace(settings, bias="constant", sigma_torque_Nm=0.0,
+                               dipole_knot_s=settings.rigid_dipole_knot_s)
+
+
+def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
+                 sigma: float) -> tuple[Solution, float, dict]:
+    """Refit with the rigid model from ``sol``; keep it when its residuals are white noise.
+
+    The random walks of bias and dipole and the process torque cost accuracy
+    when nothing in the readings needs them (measured on a model-consistent
+    1-h arc: 0.057 deg RMS against 0.014 deg rigid).  The rigid fit is kept
+    when its robust chi2/n is within 4 sqrt(2/n) of 1 — a goodness-of-fit
+    test of the simpler model, not a contest of chi-squares, which the
+    flexible model always wins.
+    """
+    n = int(np.sum(sol.layout.reading >= 0))
+    limit = 1.0 + 4.0 * np.sqrt(2.0 / max(n, 1))
+    out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
+    rs = rigid_settings(settings)
+    flexible = sol.model.torque or len(sol.model.bias_knots_s) > 1 or \
+        (sol.model.dipole == "linear" and settings.dipole_knot_s < rs.dipole_knot_s)
+    if not flexible:
+        out["chosen"] = "rigid"
+        out["rigid_chi2_robust"] = chi2r
+        return sol, chi2r, out
+    t0, t1 = float(sol.layout.node_t_s[0]), float(arc.t_s[-1])
+    dipole = sol.model.dipole
+    if dipole == "linear" and (t1 - t0) < 2 * rs.dipole_knot_s:
+        dipole = "constant"
+    model = make_model(rs, t0, t1, dipole)
+    init = initial_from(sol, sol.layout, model, arc, inertia, settings.max_step_s)
+    # a rigid model that fits converges from the flexible solution in ~10 iterations; one that does not
+    # only needs to be seen not to fit
+    rs_short = dataclasses.replace(rs, max_iter=min(30, rs.max_iter))
+    rigid = solve(arc, inertia, rs_short, model, init, sigma, layout=sol.layout)
+    r_chi2 = robust_chi2(rigid.e_raw[rigid.layout.reading >= 0], sigma)
+    out.update(rigid_chi2_robust=r_chi2, rigid_status=rigid.status, rigid_iterations=rigid.iterations,
+               rigid_solve_s=rigid.solve_s)
+    if rigid.success and r_chi2 <= limit:
+        out["chosen"] = "rigid"
+        return rigid, r_chi2, out
+    return sol, chi2r, out
 
 
 def reading_sigma(arc: Arc) -> tuple[float, str]:

@@ -243,7 +243,9 @@ def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool,
 
 def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, progress) -> tuple:
     """A window with no usable predecessor: DE seed and continuation, then re-solved on the window grid."""
-    found = sm.find_solution(sub, inertia, settings, seed_settings, sigma, progress=progress)
+    # the windows keep one model (the case's) so that arrival costs and seams compare like with like
+    found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
+                             sigma, progress=progress)
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
     init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)

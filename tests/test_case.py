@@ -350,6 +350,6 @@ def test_find_key_line():
 def test_unit_of_key():
     assert unit_of_key("shooting_interval_s") == "s"
     assert unit_of_key("max_rate_deg_s") == "deg/s"
-    assert unit_of_key("dipole_rate_sigma_Am2_per_s") == "A m^2/s"
+    assert unit_of_key("sigma_dipole_Am2") == "A m^2"
     assert unit_of_key("sigma_bias_nT") == "nT"
     assert unit_of_key("robust") is None

@@ -151,6 +151,7 @@ def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
     assert est.k == pytest.approx(0.0431, abs=4 * est.sigma_k)
     assert np.all(np.abs(est.bias_nT.value[0] - [-12463.0, -9492.0, -10948.0]) < 4 * est.bias_nT.sigma[0] + 1.0)
     assert est.stats["chi2_per_reading"] == pytest.approx(1.0, abs=0.2)
+    assert est.stats["model_choice"]["chosen"] == "rigid"        # nothing here for the random walks to explain
 
 
 def test_knot_spacing_longer_than_the_arc_is_an_error(short_case):
@@ -184,3 +185,31 @@ def test_polished_seed_candidates_in_one_minimum_count_once():
     z, c = _distinct_polished(np.stack([base, near, turned, spun]), np.array([1.0, 1.1, 2.0, 3.0]))
     assert np.allclose(c, [1.0, 2.0, 3.0])
     assert np.allclose(z[1], turned) and np.allclose(z[2], spun)
+
+
+def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
+    """The rigid refit is kept on white residuals only: a 100-nT drifting bias keeps the flexible model."""
+    consistent = SPEC.format(duration=601.0)                  # readings 0..600 s: nodes on truth rows
+    drifting = consistent.replace(
+        "[bias_drift]\nenabled = false",
+        "[bias_drift]\nenabled = true\nmodel = \"sinusoids\"\namplitude_nT = 100.0\nn_terms = 3\n"
+        "period_min_s = 300.0\nperiod_max_s = 900.0\nthermal_nT = 0.0")
+    assert drifting != consistent
+    settings = SmootherSettings(dipole="constant")
+    chosen = {}
+    for name, spec in {"consistent": consistent, "drifting": drifting}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "spec.toml").write_text(spec)
+        simulate_spec(tmp_path / name / "spec.toml", tmp_path / name / "case")
+        case = load_case(tmp_path / name / "case" / "case.toml")
+        arc, truth = build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
+        inertia = dyn.Inertia(case.inertia_kg_m2)
+        layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+        model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+        sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
+                       layout=layout)
+        chi2r = sm.robust_chi2(sol.e_raw[sol.layout.reading >= 0], 1.0)
+        _, _, choice = sm._rigid_check(sol, chi2r, arc, inertia, settings, 1.0)
+        chosen[name] = choice["chosen"]
+        assert choice["flexible_chi2_robust"] < choice["rigid_chi2_robust"] + 1e-9
+    assert chosen == {"consistent": "rigid", "drifting": "flexible"}

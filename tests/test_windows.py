@@ -97,7 +97,7 @@ def _chain(arc, truth, inertia, settings, ws):
 
 def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min):
     case, arc, truth = arc_20min
-    settings = SmootherSettings(dipole="constant")
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
     ws = WindowSettings(length_s=600.0, overlap_s=300.0)
     results, eb, batch = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws)
     assert len(results) == 3
@@ -121,7 +121,7 @@ def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min):
 def test_a_smoothed_prior_would_be_overconfident(arc_20min):
     """The arrival cost is the filtered estimate: looser than the previous window's smoothed one."""
     case, arc, truth = arc_20min
-    settings = SmootherSettings(dipole="constant")
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
     ws = WindowSettings(length_s=600.0, overlap_s=300.0)
     w = wn.plan(arc.t_s, ws, INTERVAL_S)[0]
     sub = arc.slice(w.start_s, w.stop_s)
@@ -141,7 +141,7 @@ def test_a_smoothed_prior_would_be_overconfident(arc_20min):
 def windowed_run(arc_20min, tmp_path_factory):
     case, arc, truth = arc_20min
     folder = tmp_path_factory.mktemp("checkpoints")
-    settings = SmootherSettings(dipole="constant")
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
     seed = SeedSettings(population=120, generations=40)
     ws = WindowSettings(length_s=600.0, overlap_s=300.0)
     inertia = dyn.Inertia(case.inertia_kg_m2)
@@ -179,6 +179,6 @@ def test_resume_refuses_checkpoints_of_other_inputs(windowed_run, tmp_path):
     est, folder, (arc, inertia, settings, seed, ws), _ = windowed_run
     copy = tmp_path / "ck"
     shutil.copytree(folder, copy)
-    other = SmootherSettings(dipole="constant", huber_threshold=4.0)
+    other = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, huber_threshold=4.0)
     with pytest.raises(SmootherError, match="checkpoint of other inputs"):
         wn.smooth_windows(arc, inertia, other, seed, ws, checkpoint_dir=copy, resume=True)
