@@ -292,7 +292,7 @@ def make_report(case_path, out_dir=None, methods=DEFAULT_METHODS, rerun: bool = 
         _analyse(ctx, r)
 
     for fig_fn in (_fig_readings, _fig_residuals, _fig_cost, _fig_attitude, _fig_rates, _fig_bias, _fig_dipole,
-                   _fig_errors, _fig_sun, _fig_counts):
+                   _fig_errors, _fig_windows, _fig_sun, _fig_counts):
         try:
             fig_fn(ctx)
         except Exception as exc:  # one broken figure must not lose the rest of the report
@@ -737,6 +737,82 @@ def _fig_errors(ctx: _Context) -> None:
           "Solid: the error of each method against truth.csv; dashed: the same method's own 1-sigma. "
           "An honest estimator's solid line wanders around its dashed one; a filter's convergence is the "
           f"initial fall. Convergence time: the first time after which the error stays below {CONVERGED_DEG:g}°.")
+
+
+_EVENT_STYLE = {"re-seed": ("tab:red", "--"), "rejected": ("black", "-"), "new segment": ("0.5", ":")}
+
+
+def _fig_windows(ctx: _Context) -> None:
+    """Long arcs: each window's fit, the seams' attitude jumps against their 1-sigma, k per window, events."""
+    from .times import parse_utc, seconds_since
+
+    rows = []
+    for r in ctx.results:
+        st = ((r.params or {}).get("stats") or {})
+        if st.get("windows"):
+            off = 0.0
+            if (r.params or {}).get("epoch0_utc"):
+                off = float(seconds_since(np.array([parse_utc(r.params["epoch0_utc"])]), ctx.epoch0)[0])
+            rows.append((r, st, off))
+    if not rows:
+        return
+    fig, axs = _new_figure(3, 1, height=2.4)
+    ax_c, ax_s, ax_k = axs[0, 0], axs[1, 0], axs[2, 0]
+    seen = set()
+    for r, st, off in rows:
+        col = _color(r.method)
+        for w in st["windows"]:
+            a, b = ctx.tx(np.array([w["start_s"], w["stop_s"]]) + off)
+            ok = w.get("accepted", False)
+            ax_c.plot([a, b], [w.get("chi2_robust", np.nan)] * 2, "-", color=col if ok else "black",
+                      lw=2.0, alpha=0.8, solid_capstyle="butt")
+        seams = st.get("seams") or []
+        if seams:
+            ts = ctx.tx(np.array([x["t_s"] for x in seams]) + off)
+            ax_s.semilogy(ts, [max(x["jump_deg"], 1e-5) for x in seams], "o", color=col, ms=4,
+                          label=f"{r.method}: jump at the seam")
+            ax_s.semilogy(ts, [max(x["sigma_before_deg"], x["sigma_after_deg"]) for x in seams], "_", color=col,
+                          ms=10, mew=2, label="its 1σ (the larger side)")
+        ks = st.get("k_series") or []
+        if ks:
+            t = ctx.tx(np.array([x["t_s"] for x in ks]) + off)
+            k = np.array([x["k"] for x in ks])
+            sk = np.array([x["sigma_k"] for x in ks], dtype=float)
+            ax_k.errorbar(t, k, yerr=sk, fmt="o", color=col, ms=3, capsize=2, label=f"{r.method}: k per window")
+        for ev in st.get("events") or []:
+            c, ls = _EVENT_STYLE.get(ev.get("kind"), ("tab:purple", "-."))
+            lab = ev.get("kind") if ev.get("kind") not in seen else None
+            seen.add(ev.get("kind"))
+            for ax in (ax_c, ax_s, ax_k):
+                ax.axvline(ctx.tx(np.array([ev["t_s"] + off]))[0], color=c, ls=ls, lw=1.0,
+                           label=lab if ax is ax_c else None)
+    k_true = _float(ctx.case.truth.get("k")) if isinstance(ctx.case.truth, dict) else None
+    if k_true:
+        ax_k.axhline(k_true, color="black", ls="--", lw=1, label="true k")
+    accept = rows[0][0].params.get("stats", {}).get("chi2_accept") if rows[0][0].params else None
+    ax_c.axhline(accept or 10.0, color="0.3", ls=":", lw=1, label="acceptance limit")
+    ax_c.set_ylabel("robust χ²/n")
+    ax_c.set_yscale("log")
+    ax_c.set_title("each window's robust chi-square per reading (bar over its span; black: not accepted)",
+                   fontsize=9)
+    ax_s.set_ylabel("attitude jump (deg)")
+    ax_s.set_title("attitude jump where consecutive windows meet, against the 1-sigma there", fontsize=9)
+    ax_k.set_ylabel("scale k")
+    ax_k.set_title("scale factor k estimated by each window (±1σ)", fontsize=9)
+    for ax in (ax_c, ax_s, ax_k):
+        ax.grid(alpha=0.3, which="both")
+        handles, labels = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(fontsize=8, loc="upper right", ncol=4)
+    ax_k.set_xlabel(ctx.tlabel())
+    fig.suptitle("Sliding windows: fit, seams, scale and events", fontsize=11)
+    n_ev = sum(len(st.get("events") or []) for _, st, _ in rows)
+    _save(ctx, fig, "fig_windows", "Windows and seams",
+          "Long arcs run as overlapping windows, each carrying the previous one's estimate as an arrival cost. "
+          "Top: the fit of every window; middle: the attitude jump at each seam (a dot) against the 1-sigma "
+          "there (a bar): dots below their bars mean a continuous history; bottom: k per window. Vertical "
+          f"lines mark the {n_ev} recorded events (re-seeds by the DE search, rejected windows, new segments "
+          "after long gaps).")
 
 
 def _eclipse_spans(t_s: np.ndarray, ecl: np.ndarray):

@@ -182,3 +182,17 @@ def test_resume_refuses_checkpoints_of_other_inputs(windowed_run, tmp_path):
     other = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, huber_threshold=4.0)
     with pytest.raises(SmootherError, match="checkpoint of other inputs"):
         wn.smooth_windows(arc, inertia, other, seed, ws, checkpoint_dir=copy, resume=True)
+
+
+def test_the_report_of_a_windowed_run_shows_windows_seams_and_events(windowed_run, arc_20min, tmp_path):
+    from smoother.outputs import write_attitude_csv, write_params_json
+    from smoother.report import make_report
+
+    est, *_ = windowed_run
+    case, *_ = arc_20min
+    out = tmp_path / "report"
+    write_params_json(out / "smoother" / "params.json", est)
+    write_attitude_csv(out / "smoother" / "attitude.csv", est)
+    html = make_report(case.path, out, methods=("smoother",))
+    assert (out / "fig_windows.png").stat().st_size > 10_000
+    assert "fig_windows" in html.read_text()
