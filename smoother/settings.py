@@ -131,6 +131,10 @@ class WindowSettings:
     overlap_s: float = _f(600.0, "overlap of consecutive windows, s", minimum=0.0)
     max_gap_s: float = _f(600.0, "longest telemetry gap bridged by the dynamics; longer starts a new segment, s",
                           minimum=0.0, exclusive_minimum=True)
+    extend_s: float = _f(600.0, "a window's span beyond what the previous one solved is reached in stages: "
+                         "the first this much past it, each next doubling, each warm-started from the last "
+                         "(open-loop prediction over a whole window step loses the basin), s", minimum=0.0,
+                         exclusive_minimum=True)
 
 
 #: Case-file table name -> settings dataclass.

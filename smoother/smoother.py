@@ -158,6 +158,8 @@ class _Problem:
     expand_fn: ca.Function
     pnames: list
     pshapes: list
+    patterns: dict = field(default_factory=dict, repr=False)
+    wshapes: dict = field(default_factory=dict, repr=False)
     symbols: dict = field(default_factory=dict, repr=False)
     cost_history: list = field(default_factory=list)
     build_s: float = 0.0
@@ -237,8 +239,43 @@ def eval_threads() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
+def _sparsity(shape: tuple[int, int], pattern) -> ca.Sparsity:
+    rows, cols = pattern
+    return ca.Sparsity.triplet(shape[0], shape[1], list(rows), list(cols))
+
+
+def weight_patterns(layout: Layout, model: Model) -> dict:
+    """Nonzero patterns (rows, cols) of the hat-weight matrices Wc, Wm (intervals x knots) and Wc0, Wm0.
+
+    They are part of a problem's shape: with the weights structurally sparse,
+    each interval's copy depends on its two bracketing knots only, and
+    CasADi's colouring sees that (a symbolic dense weight matrix cost one
+    Jacobian direction per knot).
+    """
+    mid = 0.5 * (layout.node_t_s[:-1] + layout.node_t_s[1:])
+    out = {}
+    for name, knots, t in (("Wc", model.bias_knots_s, mid), ("Wc0", model.bias_knots_s, layout.node_t_s[:1]),
+                           ("Wm", model.dipole_knots_s, mid), ("Wm0", model.dipole_knots_s, layout.node_t_s[:1])):
+        if name.startswith("Wm") and model.dipole == "none":
+            out[name] = ((0,), (0,))
+            continue
+        r, c = np.nonzero(hat_weights(t, knots))
+        if name.endswith("0"):
+            r, c = c, np.zeros_like(c)          # a column vector (knots, 1)
+        out[name] = (tuple(int(x) for x in r), tuple(int(x) for x in c))
+    return out
+
+
+def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
+    """The entries of ``dense`` at the pattern's nonzeros, in CasADi's (column-major) nonzero order."""
+    sp_ = _sparsity(shape, pattern)
+    rows, cols = sp_.get_triplet()
+    d = np.asarray(dense, dtype=float).reshape(shape)
+    return d[np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)]
+
+
 def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
-           dipole_on: bool, threads: int = 1) -> _Problem:
+           dipole_on: bool, threads: int = 1, patterns: dict | None = None) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -271,23 +308,25 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     P = {
         "dt": ca.MX.sym("dt", S, M), "b": ca.MX.sym("b", 3, (S + 1) * M), "r": ca.MX.sym("r", 3, (S + 1) * M),
         "oh": ca.MX.sym("oh", 3, S * M), "y": ca.MX.sym("y", S, M), "w": ca.MX.sym("w", S, M),
-        "Wc": ca.MX.sym("Wc", M, nc), "Wm": ca.MX.sym("Wm", M, max(nm, 1)),
+        "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
         # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0)),
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
         "z0_mean": ca.MX.sym("z0_mean", 14), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14, 14),
-        "Wc0": ca.MX.sym("Wc0", nc), "Wm0": ca.MX.sym("Wm0", max(nm, 1)),
+        "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
     }
+    shapes = {"Wc": (M, nc), "Wm": (M, max(nm, 1)), "Wc0": (nc, 1), "Wm0": (max(nm, 1), 1)}
+    Wmat = {n: ca.MX(_sparsity(shapes[n], patterns[n]), P[n]) for n in shapes}
     pvec = ca.vertcat(*[ca.vec(v) for v in P.values()])
     k = P["k_ref"] * ks
     w_unscale = ca.diag(ca.DM([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S]))
     Xphys = ca.mtimes(w_unscale, X)
     # what the copies must equal
     Kl_of_w = ca.repmat(ks, 1, M)
-    Cl_of_w = ca.mtimes(C, P["Wc"].T)                                # (3, M), scaled
-    Ml_of_w = ca.mtimes(Md, P["Wm"].T) if dipole_on else ca.MX(3, 0)
+    Cl_of_w = ca.mtimes(C, Wmat["Wc"].T)                             # (3, M), scaled
+    Ml_of_w = ca.mtimes(Md, Wmat["Wm"].T) if dipole_on else ca.MX(3, 0)
     lifted_of_w = ca.vertcat(ca.vec(Kl_of_w), ca.vec(Cl_of_w), *([ca.vec(Ml_of_w)] if dipole_on else []))
     g_lift = lifted - lifted_of_w
     m_int = M_SCALE_AM2 * Ml if dipole_on else ca.MX.zeros(3, M)
@@ -303,8 +342,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))
     if torque:
         e_terms.append(ca.vec(Tq))
-    c0 = C_SCALE * ca.mtimes(C, P["Wc0"])
-    m0 = M_SCALE_AM2 * ca.mtimes(Md, P["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
+    c0 = C_SCALE * ca.mtimes(C, Wmat["Wc0"])
+    m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
     z0 = ca.vertcat(Xphys[:, 0], k, c0, m0)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
@@ -343,7 +382,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         slots_fn=ca.Function("slots", [wvec, pvec], [xs_u]),
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
-        pnames=list(P.keys()), pshapes=[P[n].shape for n in P],
+        pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
         symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "g_core": g_core,
                  "xs": xs},
         cost_history=history,
@@ -358,9 +397,11 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     nm = len(model.dipole_knots_s) if dipole_on else 0
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
            settings.robust, settings.hessian, settings.max_iter, dipole_on, eval_threads())
+    patterns = weight_patterns(layout, model)
+    key = key + (tuple(sorted(patterns.items())),)
     if key not in _SOLVERS:
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-                               settings, dipole_on, threads=key[-1])
+                               settings, dipole_on, threads=eval_threads(), patterns=patterns)
     return _SOLVERS[key]
 
 
@@ -463,6 +504,8 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "Wm0": (hat_weights(layout.node_t_s[:1], model.dipole_knots_s)[0] if model.dipole != "none"
                 else np.zeros(1)),
     }
+    for n in ("Wc", "Wm", "Wc0", "Wm0"):
+        vals[n] = _nonzeros(vals[n], prob.wshapes[n], prob.patterns[n])
     return np.concatenate([np.asarray(vals[n], dtype=float).ravel(order="F") for n in prob.pnames])
 
 

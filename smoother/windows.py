@@ -265,8 +265,18 @@ def _arrival_chi2(sol: sm.Solution, prior: sm.Prior) -> tuple[float, int]:
     return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
 
 
+def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float]:
+    """Intermediate ends between what the last window solved and this window's end (doubling steps)."""
+    stops, step = [], extend_s
+    while solved_to_s + step < w.stop_s - 0.5 * extend_s:
+        stops.append(solved_to_s + step)
+        step *= 2.0
+    return stops
+
+
 def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float | None, inertia, settings,
-                 seed_settings, sigma: float, progress=None) -> tuple[sm.Solution, WindowResult]:
+                 seed_settings, sigma: float, progress=None, extend_s: float = 600.0
+                 ) -> tuple[sm.Solution, WindowResult]:
     """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch."""
     t0 = time.perf_counter()
     sub = arc.slice(w.start_s, w.stop_s)
@@ -280,8 +290,20 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         prior, _ = sm.arrival_prior(prev, w.start_s)
         layout = _layout(sub, w, settings)
         model = _model(w, settings, dipole)
-        init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+        cur, stages = prev, []
+        for stop in _stage_stops(float(prev.layout.node_t_s[-1]), w, extend_s):
+            part = arc.slice(w.start_s, stop)
+            lay = sm.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s)
+            mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]), dipole if
+                                (dipole != "linear" or part.t_s[-1] - w.start_s >= 2 * settings.dipole_knot_s)
+                                else "constant")
+            st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
+            cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia, settings.max_step_s),
+                           sigma, prior=prior, layout=lay)
+            stages.append({"stop_s": float(stop), "status": cur.status, "iterations": cur.iterations})
+        init = sm.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
         sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+        record["stages"] = stages
         chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
         a2, dof = _arrival_chi2(sol, prior)
         record.update(start="warm (previous window, arrival cost)", arrival_chi2=a2, arrival_dof=dof)
@@ -403,7 +425,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     for w in windows[len(done):]:
         pred = prev_sol if (not w.first and last is not None and last.accepted) else None
         prev_chi2 = last.record["chi2_robust"] if pred is not None else None
-        sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None)
+        sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
+                              extend_s=ws.extend_s)
         if w.first and w.segment > 0:
             r.record["events"].insert(0, {"t_s": w.start_s, "kind": "new segment",
                                           "detail": f"telemetry gap longer than {ws.max_gap_s:g} s before "

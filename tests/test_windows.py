@@ -196,3 +196,37 @@ def test_the_report_of_a_windowed_run_shows_windows_seams_and_events(windowed_ru
     html = make_report(case.path, out, methods=("smoother",))
     assert (out / "fig_windows.png").stat().st_size > 10_000
     assert "fig_windows" in html.read_text()
+
+
+@pytest.mark.slow
+def test_smoother_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(arc_20min, tmp_path):
+    """The real thing: `smoother run` in a process, SIGKILL once a window is on disk, `--resume`."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    case, *_ = arc_20min
+    folder = tmp_path / "case"
+    shutil.copytree(case.path.parent, folder)
+    with open(folder / "case.toml", "a", encoding="utf-8") as f:
+        f.write('\n[smoother]\ndipole = "constant"\nbias = "constant"\nsigma_torque_Nm = 0.0\n'
+                '[seed]\npopulation = 120\ngenerations = 40\n[windows]\nlength_s = 600.0\noverlap_s = 300.0\n')
+    cmd = [sys.executable, "-m", "smoother", "run", str(folder / "case.toml")]
+    subprocess.run(cmd + ["--out", str(tmp_path / "whole")], check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + ["--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while not list((killed / "checkpoints").glob("window-*.npz")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(list((killed / "checkpoints").glob("window-*.npz")))
+    assert 1 <= n_before < 3 and not (killed / "attitude.csv").exists()
+    subprocess.run(cmd + ["--out", str(killed), "--resume"], check=True, capture_output=True)
+    assert (killed / "attitude.csv").read_bytes() == (tmp_path / "whole" / "attitude.csv").read_bytes()
+    import json
+
+    stats = json.loads((killed / "params.json").read_text())["stats"]
+    assert stats["resumed_windows"] == n_before
