@@ -46,6 +46,9 @@ class SmootherSettings:
                            "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
                            "consistent with white noise (within 4 sqrt(2/n) of 1): the readings then hold "
                            "nothing the random walks must explain")
+    rigid_stage_s: float = _f(960.0, "continuation stages up to this length fit the rigid model; longer ones "
+                              "the random walks (intermediate stages are abandoned above robust chi2/n 10, the "
+                              "final fit judged by chi2_accept), s", minimum=0.0)
     rigid_dipole_knot_s: float = _f(300.0, "dipole knot spacing of the rigid model, s", minimum=0.0,
                                     exclusive_minimum=True)
     robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))
@@ -54,9 +57,10 @@ class SmootherSettings:
     hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact", choices=("gauss-newton", "exact"))
     max_iter: int = _f(200, "IPOPT iteration limit of the final solve", minimum=1)
     stage_max_iter: int = _f(60, "IPOPT iteration limit of the intermediate continuation stages", minimum=1)
-    chi2_accept: float = _f(10.0, "largest accepted robust chi-square per reading before re-seeding (wrong "
-                            "basins measured at 20-25, right ones at 1-3 with tens of nT of unmodelled field)",
-                            minimum=0.0,
+    chi2_accept: float = _f(2.0, "largest accepted robust chi-square per reading before re-seeding; with the "
+                            "random walks the right basin fits to the noise (measured 0.9-1.05, the flare case's "
+                            "defects included) and wrong ones do not (3-25; one at 2.98 was 98 deg off); a case "
+                            "whose sigma is too small by 30 % or more needs it raised", minimum=0.0,
                             exclusive_minimum=True)
     max_reseeds: int = _f(8, "re-seeds tried when a solve is not accepted (an abandoned candidate costs one "
                           "short stage)", minimum=0)

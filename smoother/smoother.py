@@ -193,6 +193,8 @@ class _Problem:
 
 
 _SOLVERS: dict = {}
+#: Built problems kept (least recently used dropped first): a sweep worker grew to 2 GB unbounded.
+MAX_CACHED_PROBLEMS = 24
 
 
 def _interval_function(inertia: dyn.Inertia, S: int) -> ca.Function:
@@ -399,7 +401,11 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
            settings.robust, settings.hessian, settings.max_iter, dipole_on, eval_threads())
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
-    if key not in _SOLVERS:
+    if key in _SOLVERS:
+        _SOLVERS[key] = _SOLVERS.pop(key)                 # most recently used last
+    else:
+        while len(_SOLVERS) >= MAX_CACHED_PROBLEMS:      # a long sweep meets many shapes: bound the memory
+            _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
                                settings, dipole_on, threads=eval_threads(), patterns=patterns)
     return _SOLVERS[key]
@@ -803,7 +809,13 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         # the stage fits the final dipole model as soon as it holds two knot spacings: a varying
         # dipole fitted as a constant raises chi2 enough to get the right basin abandoned
         stage_dipole = dipole if (dipole != "linear" or L >= 2 * settings.dipole_knot_s) else "constant"
-        model = make_model(settings, t_start_s, sub.t_s[-1], stage_dipole)
+        # early stages fit the rigid model: on a short span the random walks buy little fit but let a slow
+        # rotator's attitude slide about the field direction into a wrong basin (global-convergence draw 21)
+        rigid_stage = not last and L <= settings.rigid_stage_s
+        stage_settings = rigid_settings(settings) if rigid_stage else settings
+        if rigid_stage and stage_dipole == "linear" and L < 2 * stage_settings.dipole_knot_s:
+            stage_dipole = "constant"
+        model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole)
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         if prev is None:
             xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)
@@ -811,8 +823,8 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
                            m_knots=np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0))
         else:
             init = initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
-        st = settings if last else dataclasses.replace(settings, max_iter=min(settings.stage_max_iter,
-                                                                               settings.max_iter))
+        st = stage_settings if last else dataclasses.replace(stage_settings, max_iter=min(
+            settings.stage_max_iter, settings.max_iter))
         sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
         chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
@@ -820,7 +832,12 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         if progress is not None:
             progress(stages[-1])
         prev = sol
-        if chi2r > settings.chi2_accept and not last:
+        # an intermediate stage only has to show a right basin (a model switch or the stage's iteration
+        # limit can leave it short of the noise level); the final fit is judged by chi2_accept
+        limit = max(settings.chi2_accept, STAGE_CHI2)
+        if rigid_stage:
+            stages[-1]["model"] = "rigid"
+        if chi2r > limit and not last:
             # a wrong basin does not get better by growing the arc: give up on this start early
             stages[-1]["abandoned"] = True
             break
@@ -963,6 +980,11 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+#: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones
+#: at 1-7 with the flare case's drifting bias and varying dipole (docs/design/smoother.md).
+STAGE_CHI2 = 10.0
 
 
 def rigid_settings(settings: SmootherSettings) -> SmootherSettings:
