@@ -923,16 +923,25 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     best = None
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
+        cand = None
         if attempt == 0:
             cand = sd
         elif tried + 1 < len(sd.candidates):
             tried += 1
             cand = seedmod.seed_from_candidate(sd.candidates[tried], arc, inertia, sd.covered_s,
                                                seed_settings.step_s)
-        else:
-            # every polished candidate tried: search again, longer sub-arc, other random stream
+            if cand.rms > SEED_RMS_HOPELESS * sigma:
+                # candidates come best first: this and the rest do not fit the sub-arc (global sweep draw 8:
+                # nine candidates at 5-100 sigma, each costing a 240-s stage); search again instead
+                events.append(f"seed candidates {tried}+ fit the sub-arc at {cand.rms / sigma:.3g} sigma RMS or "
+                              f"worse: searching again")
+                cand = None
+        if cand is None:
+            # every useful polished candidate tried: search again, longer sub-arc, more generations,
+            # other random stream
             seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
-                                                subarc_s=1.5 * seed_settings.subarc_s)
+                                                subarc_s=1.5 * seed_settings.subarc_s,
+                                                generations=int(1.5 * seed_settings.generations))
             sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
             seed_wall += sd.wall_s
             seed_evals += sd.evaluations
@@ -981,6 +990,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
 
+
+#: A polished seed candidate whose RMS on the sub-arc exceeds this many reading sigmas is not worth a solve
+#: (right basins measured at 1.0-1.3 sigma, the flare case's defects included).
+SEED_RMS_HOPELESS = 4.0
 
 #: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones
 #: at 1-7 with the flare case's drifting bias and varying dipole (docs/design/smoother.md).
