@@ -463,6 +463,15 @@ def step_grid(arc: Arc, max_step_s: float) -> StepGrid:
 # --------------------------------------------------------------------------- the forward pass
 
 
+def _filter_inputs(arc: Arc, model: "FilterModel", grid: "StepGrid", sigma_meas: float):
+    """What `filter_forward` and `filter_bank` read: the layout, the readings, the grid, the noise levels."""
+    L = model.layout
+    return (L, L.n_err, np.asarray(arc.y, dtype=float), arc.onehot(), arc.b_gcrf_nT, grid.t_s, grid.b_gcrf_nT,
+            grid.r_gcrf_km, grid.sun_gcrf, grid.lit, grid.at, sigma_meas ** 2, model.sigma_torque_Nm ** 2,
+            model.rates(), model.field_nT ** 2 if L.field is not None else 0.0, GATE_SIGMA ** 2,
+            np.eye(L.n_err))
+
+
 def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0: np.ndarray, P0: np.ndarray,
                    sigma_meas: float, grid: StepGrid, start: int = 0, stop: int | None = None,
                    progress=None) -> FilterHistory:
@@ -476,16 +485,8 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     predict, measure = fn.predict, fn.measure
     stop = arc.n if stop is None else stop
     n = stop - start
-    L = model.layout
-    n_err = L.n_err
-    y, onehot, bg = np.asarray(arc.y, dtype=float), arc.onehot(), arc.b_gcrf_nT
-    tg, b, r, sun, lit, at = grid.t_s, grid.b_gcrf_nT, grid.r_gcrf_km, grid.sun_gcrf, grid.lit, grid.at
-    R = sigma_meas ** 2
-    var_tau = model.sigma_torque_Nm ** 2
-    d_rate = model.rates()
-    var_f = model.field_nT ** 2 if L.field is not None else 0.0
-    gate2 = GATE_SIGMA ** 2
-    eye = np.eye(n_err)
+    L, n_err, y, onehot, bg, tg, b, r, sun, lit, at, R, var_tau, d_rate, var_f, gate2, eye = \
+        _filter_inputs(arc, model, grid, sigma_meas)
 
     hist = FilterHistory(
         x_pred=np.empty((n, len(x0))), P_pred=np.empty((n, n_err, n_err)), x_filt=np.empty((n, len(x0))),
@@ -553,16 +554,8 @@ def filter_bank(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0
     fn = ekf_functions(inertia, model.normals, model.layout)
     K = len(x0)
     predict, measure = fn.predict.map(K), fn.measure.map(K)
-    L = model.layout
-    n_err = L.n_err
-    y, onehot, bg = np.asarray(arc.y, dtype=float), arc.onehot(), arc.b_gcrf_nT
-    tg, b, r, sun, lit, at = grid.t_s, grid.b_gcrf_nT, grid.r_gcrf_km, grid.sun_gcrf, grid.lit, grid.at
-    R = sigma_meas ** 2
-    var_tau = model.sigma_torque_Nm ** 2
-    d_rate = model.rates()
-    var_f = model.field_nT ** 2 if L.field is not None else 0.0
-    gate2 = GATE_SIGMA ** 2
-    eye = np.eye(n_err)
+    L, n_err, y, onehot, bg, tg, b, r, sun, lit, at, R, var_tau, d_rate, var_f, gate2, eye = \
+        _filter_inputs(arc, model, grid, sigma_meas)
     H_ = [FilterHistory(x_pred=np.empty((stop, x0.shape[1])), P_pred=np.empty((stop, n_err, n_err)),
                         x_filt=np.empty((stop, x0.shape[1])), P_filt=np.empty((stop, n_err, n_err)),
                         Phi=np.empty((stop, n_err, n_err)), innovation=np.empty(stop), innovation_var=np.empty(stop),
