@@ -6,6 +6,11 @@ run are measured side by side on this machine (compare ratios, not seconds).
     python benchmarks/bench_smoother.py                 # model-consistent 1 h + shipped short/flare cases
     python benchmarks/bench_smoother.py --global 50     # plus N random true states (slow: ~1 min each)
     python benchmarks/bench_smoother.py --de-batch      # plus the published DE batch method on the same arcs
+    python benchmarks/bench_smoother.py --variants      # plus the exact Hessian and scipy least_squares
+                                                        # single shooting from the same seed
+
+The global-convergence figure over 50 random states is also the shipped sweep
+``cases/sweeps/global-convergence.toml`` (results under reports/sweeps/).
 
 The Cramér-Rao bound is the attitude covariance from the information matrix
 at the solution (the smoother's own sigma_att, which for a Gauss-Newton
@@ -15,6 +20,7 @@ least-squares fit with the right noise level is the CRLB at the estimate).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -64,13 +70,54 @@ rms_nT = 30.0
 """
 
 
-def run_one(case_path: Path, method: str = "smoother") -> dict:
+def least_squares_single_shooting(case, arc):
+    """scipy least_squares over the seed's 9 unknowns (attitude, rate, dipole; k and offsets projected out)
+    on the whole arc by single shooting, from the same DE seed as the smoother; an Estimate without
+    covariance (sigma_att from the Gauss-Newton covariance of the 9 unknowns is not mapped: zeros)."""
+    from scipy.optimize import least_squares
+
+    from smoother import dynamics as dyn
+    from smoother import seed as sd
+    from smoother.results import Estimate, ParameterSeries
+
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    settings = case.settings["seed"]
+    t0 = time.perf_counter()
+    found = sd.search(arc, inertia, settings)
+    seed_s = time.perf_counter() - t0
+    prop = sd.step_grid(arc, settings.step_s)
+    z0 = found.candidates[0]
+    fit = least_squares(lambda z: sd._residuals(z[None], arc, prop, inertia)[0], z0, method="lm", x_scale="jac")
+    x0, m = sd.decode(fit.x)
+    states = sd.propagate(x0[None], prop, m[None], inertia)
+    q = sd.quaternions_at_readings(states, prop)[0]
+    k, c, rss = sd.fit_scale_offsets(sd.body_field_at_readings(states, prop, arc), arc)
+    n = arc.n
+    b = sd.body_field_at_readings(states, prop, arc)[0]
+    resid = arc.y - k[0] * b - arc.onehot() @ c[0]
+    nan3 = np.full((1, 3), np.nan)
+    est = Estimate(method="least-squares", epoch0=arc.epoch0, t_s=arc.t_s.copy(), q=q,
+                   omega_body_rad_s=np.zeros((n, 3)), cov_att_rad2=np.repeat(np.eye(3)[None] * 1e-12, n, 0),
+                   sigma_omega_rad_s=np.zeros((n, 3)), k=float(k[0]), sigma_k=float("nan"),
+                   bias_nT=ParameterSeries(t_s=arc.t_s[:1], value=(c[0] / k[0])[None], sigma=nan3),
+                   dipole_Am2=ParameterSeries(t_s=arc.t_s[:1], value=np.asarray(m)[None], sigma=nan3),
+                   residual=resid, sigma_meas=arc.sigma or 1.0,
+                   status=f"least_squares status {fit.status}", success=bool(fit.success),
+                   stats={"seed": {"wall_s": seed_s}, "solve_s": time.perf_counter() - t0 - seed_s,
+                          "iterations": int(fit.nfev)})
+    return est
+
+
+def run_one(case_path: Path, method: str = "smoother", hessian: str | None = None) -> dict:
     case = load_case(case_path)
+    if hessian is not None:
+        case.settings["smoother"] = dataclasses.replace(case.settings["smoother"], hessian=hessian)
     arc = build_arc(case)
     t0 = time.perf_counter()
-    est = estimate(case, arc, method)
+    est = least_squares_single_shooting(case, arc) if method == "least-squares" else estimate(case, arc, method)
     wall = time.perf_counter() - t0
-    row = {"case": case.name, "method": method, "duration_s": arc.duration_s, "wall_s": wall,
+    row = {"case": case.name, "method": method + (f" ({hessian} Hessian)" if hessian else ""),
+           "duration_s": arc.duration_s, "wall_s": wall,
            "status": est.status, "success": est.success,
            "seed_s": est.stats.get("seed", {}).get("wall_s"), "build_s": est.stats.get("build_s"),
            "solve_s": est.stats.get("solve_s"), "iterations": est.stats.get("iterations")}
@@ -78,8 +125,8 @@ def run_one(case_path: Path, method: str = "smoother") -> dict:
     if truth_path.exists():
         e = errors(est, read_truth(truth_path), case.truth.get("k"))
         row.update(e.as_dict())
-        crlb = float(np.degrees(np.sqrt(np.mean(est.sigma_att_rad ** 2))))
-        row["crlb_rms_deg"] = crlb
+        crlb = float(np.degrees(np.sqrt(np.mean(est.sigma_att_rad ** 2)))) if method != "least-squares" else 0.0
+        row["crlb_rms_deg"] = crlb or None
         row["error_over_crlb"] = row["att_rms_deg"] / crlb if crlb > 0 else None
         b_true = np.array(case.truth.get("bias_nT", [np.nan] * 3))
         row["bias_err_nT"] = (est.bias_nT.value[0] - b_true).tolist()
@@ -99,6 +146,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--global", dest="n_global", type=int, default=0, help="random true states to try")
     ap.add_argument("--de-batch", action="store_true", help="also run the published DE batch method")
+    ap.add_argument("--variants", action="store_true",
+                    help="also the exact Hessian and scipy least_squares single shooting from the same seed")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "smoother.json"))
     args = ap.parse_args(argv)
     rows = []
@@ -106,13 +155,18 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
         arcs = [("consistent-10min", 600.0, False), ("consistent-1h", 3600.0, False),
-                ("field-error-30nT-1h", 3600.0, True)]
+                ("consistent-3h", 10800.0, False), ("field-error-30nT-1h", 3600.0, True)]
         paths = [(tag, synthetic(tmp, tag, dur, 11, fe, fixed)) for tag, dur, fe in arcs]
         paths += [(name, ROOT / "cases" / name / "case.toml") for name in ("avion-2023-09-30",
                                                                              "avion-2024-02-22-flare")]
         for tag, path in paths:
-            for method in ["smoother"] + (["de-batch"] if args.de_batch else []):
-                row = run_one(path, method)
+            runs = [("smoother", None)]
+            if args.variants and tag.startswith("consistent"):
+                runs += [("smoother", "exact"), ("least-squares", None)]
+            if args.de_batch and tag.startswith("consistent"):
+                runs += [("de-batch", None)]
+            for method, hessian in runs:
+                row = run_one(path, method, hessian)
                 row["tag"] = tag
                 rows.append(row)
                 print(json.dumps({k: row.get(k) for k in ("tag", "method", "att_rms_deg", "att_max_deg",
@@ -138,12 +192,15 @@ def main(argv=None) -> int:
         ok = [r.get("att_max_deg", 1e9) < 1.0 for r in conv]
         summary["global_converged_fraction"] = float(np.mean(ok))
         summary["global_n"] = len(conv)
-    print("\n| arc | method | att RMS deg | max deg | CRLB deg | err/CRLB | wall s | status |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("\n| arc | method | att RMS deg | max deg | CRLB deg | err/CRLB | wall s | seed s | build s | solve s "
+          "| iterations | status |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['tag']} | {r['method']} | {r.get('att_rms_deg', float('nan')):.4f} | "
-              f"{r.get('att_max_deg', float('nan')):.4f} | {r.get('crlb_rms_deg', float('nan')):.4f} | "
-              f"{r.get('error_over_crlb') or float('nan'):.2f} | {r['wall_s']:.1f} | {r['status']} |")
+              f"{r.get('att_max_deg', float('nan')):.4f} | {r.get('crlb_rms_deg') or float('nan'):.4f} | "
+              f"{r.get('error_over_crlb') or float('nan'):.2f} | {r['wall_s']:.1f} | "
+              f"{r.get('seed_s') or float('nan'):.1f} | {r.get('build_s') or float('nan'):.1f} | "
+              f"{r.get('solve_s') or float('nan'):.1f} | {r.get('iterations')} | {r['status']} |")
     if summary:
         print(f"\nglobal convergence: {summary['global_converged_fraction']:.2f} of {summary['global_n']}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
