@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 CASE = ROOT / "cases" / "avion-24h" / "case.toml"
 
 
-def one(case_path: Path, hours: float, work: Path) -> dict:
+def one(case_path: Path, hours: float, work: Path, resume: bool = False) -> dict:
     """Run the smoother on the first ``hours`` of the case (in this process) and measure it."""
     from smoother.case import load_case
     from smoother.evaluate import attitude_errors_deg, errors
@@ -50,7 +50,8 @@ def one(case_path: Path, hours: float, work: Path) -> dict:
     arc = arc.slice(arc.t_s[0], stop)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     tick = time.perf_counter()
-    est = estimate(case, arc, "smoother", progress=_progress_printer(), checkpoint_dir=work / "checkpoints")
+    est = estimate(case, arc, "smoother", progress=_progress_printer(), checkpoint_dir=work / "checkpoints",
+                   resume=resume)
     wall = time.perf_counter() - tick
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     truth = read_truth(case.path.parent / "truth.csv", epoch0=arc.epoch0)
@@ -83,18 +84,23 @@ def main(argv=None) -> int:
     ap.add_argument("--hours", type=float, nargs="+", default=[1.0, 6.0, 24.0], help="arc lengths to run, h")
     ap.add_argument("--case", default=str(CASE), help="the case (default: the shipped 24-h case)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "windows.json"))
+    ap.add_argument("--keep", default=None, metavar="DIR",
+                    help="keep each length's checkpoints under DIR/<hours>h and resume from them when run again "
+                         "(resumed windows are counted in the row; their time is not)")
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)     # child: one length
     ap.add_argument("--work", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one is not None:
-        print("RESULT " + json.dumps(one(Path(args.case), args.one, Path(args.work)), default=float), flush=True)
+        print("RESULT " + json.dumps(one(Path(args.case), args.one, Path(args.work), resume=bool(args.keep)),
+                                     default=float), flush=True)
         return 0
     rows = []
     for h in args.hours:
-        with tempfile.TemporaryDirectory(prefix="bench-windows-") as work:
+        with tempfile.TemporaryDirectory(prefix="bench-windows-") as tmp:
+            work = str(Path(args.keep) / f"{h:g}h") if args.keep else tmp
             print(f"--- {h:g} h", file=sys.stderr, flush=True)
-            proc = subprocess.run([sys.executable, __file__, "--one", str(h), "--case", args.case, "--work", work],
-                                  stdout=subprocess.PIPE, text=True)
+            proc = subprocess.run([sys.executable, __file__, "--one", str(h), "--case", args.case, "--work", work]
+                                  + (["--keep", args.keep] if args.keep else []), stdout=subprocess.PIPE, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode != 0 or not lines:
                 rows.append({"hours": h, "status": f"benchmark child failed (exit {proc.returncode})"})

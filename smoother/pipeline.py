@@ -20,6 +20,9 @@ from .arc import Arc
 from .errors import SolverError
 
 METHODS = ("smoother", "ekf", "ekf-rts", "de-batch")
+#: How far past the last reading the environment is computed, s (the last window's grid ends on a
+#: shooting node: the 24-h benchmark failed in its last window when it did not reach 86400 s).
+ENV_MARGIN_S = 120.0
 
 
 def build_arc(case, telemetry=None) -> Arc:
@@ -28,10 +31,11 @@ def build_arc(case, telemetry=None) -> Arc:
 
     tel = telemetry if telemetry is not None else case.load_telemetry()
     # the environment on a regular grid covering the arc, then splined: exact at the
-    # grid, far below a nT in between (see docs/design/environment.md)
+    # grid, far below a nT in between (see docs/design/environment.md); it runs ENV_MARGIN_S past the
+    # last reading, because the shooting grid of a window ends on a node, which may lie after it
     t_s = tel.t_s
-    span = float(t_s[-1] - t_s[0]) if len(t_s) else 0.0
-    grid = np.linspace(t_s[0], t_s[-1], max(4, int(np.ceil(span / 10.0)) + 1))
+    span = float(t_s[-1] - t_s[0]) + ENV_MARGIN_S if len(t_s) else 0.0
+    grid = np.linspace(t_s[0], t_s[0] + span, max(4, int(np.ceil(span / 10.0)) + 1))
     env = environment_at(case.tle, tel.epoch0, grid)
 
     def env_at(t):

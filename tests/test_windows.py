@@ -230,3 +230,16 @@ def test_smoother_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(ar
 
     stats = json.loads((killed / "params.json").read_text())["stats"]
     assert stats["resumed_windows"] == n_before
+
+
+def test_the_environment_reaches_past_the_last_reading_to_the_next_shooting_node(arc_20min):
+    """The last window's grid ends on a node after the last reading (the 24-h case ends at 86399 s)."""
+    from smoother.pipeline import ENV_MARGIN_S
+
+    _, arc, _ = arc_20min
+    short = arc.slice(arc.t_s[0], arc.t_s[-1] - 11.0)          # ends between nodes
+    plan = wn.plan(short.t_s, WindowSettings(length_s=600.0, overlap_s=300.0), INTERVAL_S)
+    assert plan[-1].grid_stop_s > short.t_s[-1]
+    assert plan[-1].grid_stop_s - short.t_s[-1] < ENV_MARGIN_S
+    b, r = arc.env_at(np.array([arc.t_s[-1] + INTERVAL_S]))
+    assert np.all(np.isfinite(b)) and np.all(np.isfinite(r))
