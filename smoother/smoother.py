@@ -291,8 +291,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     unlifted w; the solver's vector is w followed by the copies.
     """
     t0 = time.perf_counter()
-    F = _interval_function(inertia, S).map(M, "thread", threads) if threads > 1 else \
-        _interval_function(inertia, S).map(M)
+    interval = _interval_function(inertia, S)
+    F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
     X = ca.MX.sym("X", 7, M + 1)
     ks = ca.MX.sym("k_s")
     C = ca.MX.sym("C", 3, nc)
@@ -397,8 +397,9 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     """The built NLP of this shape, from the cache or newly built."""
     dipole_on = model.dipole != "none"
     nm = len(model.dipole_knots_s) if dipole_on else 0
+    threads = eval_threads()
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-           settings.robust, settings.hessian, settings.max_iter, dipole_on, eval_threads())
+           settings.robust, settings.hessian, settings.max_iter, dipole_on, threads)
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
     if key in _SOLVERS:
@@ -407,7 +408,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
         while len(_SOLVERS) >= MAX_CACHED_PROBLEMS:      # a long sweep meets many shapes: bound the memory
             _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-                               settings, dipole_on, threads=eval_threads(), patterns=patterns)
+                               settings, dipole_on, threads=threads, patterns=patterns)
     return _SOLVERS[key]
 
 
@@ -660,6 +661,15 @@ def choose_model(settings: SmootherSettings, duration_s: float, dipole: str | No
     return d
 
 
+def stage_dipole(dipole: str, span_s: float, settings: SmootherSettings) -> str:
+    """The dipole model a partial span fits: a piecewise-linear one only once it holds two knot spacings.
+
+    A varying dipole fitted as a constant raises chi2 enough to get the right basin abandoned, so a
+    stage switches to the final model as soon as it can hold it.
+    """
+    return dipole if (dipole != "linear" or span_s >= 2 * settings.dipole_knot_s) else "constant"
+
+
 def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str) -> Model:
     """Knots of the dipole and bias models over [t0, t1]."""
     dk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if dipole == "linear" else np.array([t0_s])
@@ -806,16 +816,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
     for i, L in enumerate(lengths):
         sub = arc.slice(t_start_s, t_start_s + L)
         last = i == len(lengths) - 1
-        # the stage fits the final dipole model as soon as it holds two knot spacings: a varying
-        # dipole fitted as a constant raises chi2 enough to get the right basin abandoned
-        stage_dipole = dipole if (dipole != "linear" or L >= 2 * settings.dipole_knot_s) else "constant"
         # early stages fit the rigid model: on a short span the random walks buy little fit but let a slow
         # rotator's attitude slide about the field direction into a wrong basin (global-convergence draw 21)
         rigid_stage = not last and L <= settings.rigid_stage_s
         stage_settings = rigid_settings(settings) if rigid_stage else settings
-        if rigid_stage and stage_dipole == "linear" and L < 2 * stage_settings.dipole_knot_s:
-            stage_dipole = "constant"
-        model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole)
+        model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         if prev is None:
             xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)

@@ -294,9 +294,8 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         for stop in _stage_stops(float(prev.layout.node_t_s[-1]), w, extend_s):
             part = arc.slice(w.start_s, stop)
             lay = sm.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s)
-            mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]), dipole if
-                                (dipole != "linear" or part.t_s[-1] - w.start_s >= 2 * settings.dipole_knot_s)
-                                else "constant")
+            mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]),
+                                sm.stage_dipole(dipole, float(part.t_s[-1] - w.start_s), settings))
             st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
             cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia, settings.max_step_s),
                            sigma, prior=prior, layout=lay)
