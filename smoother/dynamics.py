@@ -136,6 +136,24 @@ def reading(q, b_gcrf_nT, axis_onehot, k, bias_body_nT):
     return k * sum(sel[i] * (b_body[i] + bias[i]) for i in range(3))
 
 
+def panel_dipole(q, sun_gcrf, lit, panels, normals):
+    """Dipole (A m^2, body) of the sunlit faces: ``Σ_f d_f max(0, n_f · A(q) s) lit``.
+
+    ``panels`` the face dipoles stacked (..., 3F), ``normals`` (F, 3) numeric unit
+    normals, body axes; numpy (batch on the last axis) or CasADi (``max`` has the
+    subgradient 0/1 at the terminator).
+    """
+    s_body = att.split(att.rotate(q, sun_gcrf), 3)
+    symbolic = att.is_symbolic(s_body[0])
+    pan = att.split(panels, 3 * len(normals))
+    out = [0.0 * s_body[0]] * 3
+    for f, nf in enumerate(normals):
+        c = sum(float(nf[i]) * s_body[i] for i in range(3))
+        c = (ca.fmax(c, 0.0) if symbolic else np.maximum(c, 0.0)) * lit
+        out = [out[i] + pan[3 * f + i] * c for i in range(3)]
+    return att.join(out) if symbolic else np.stack(out, axis=-1)
+
+
 def energy_J(x, inertia: Inertia):
     """Rotational kinetic energy ``½ ωᵀ J ω`` (J) of states x (..., 7), numpy."""
     w = np.asarray(x)[..., 4:]

@@ -69,8 +69,8 @@ from .calibration import ScaleCalibration, autocorrelation_time, body_field, cal
 from .constants import NT_PER_T
 from .results import Estimate, ParameterSeries
 from .settings import EkfSettings
-from .sun import eclipse_fraction, sun_position_gcrf_km
-from .times import add_seconds
+from .dynamics import panel_dipole
+from .sun import sun_and_light
 
 __all__ = ["run_ekf", "rts_smooth", "filter_forward", "ekf_functions", "EkfFunctions", "FilterHistory",
            "FilterModel", "Hypothesis", "Layout", "SeedPrior", "blind_hypotheses", "seed_hypothesis",
@@ -188,24 +188,6 @@ def ekf_functions(inertia: dyn.Inertia, panel_normals_body=(), layout: Layout | 
     if layout.n_faces != len(normals):
         raise ValueError(f"expected {layout.n_faces} face normals for the layout, got {len(normals)}")
     return _ekf_functions_cached(tuple(np.asarray(inertia.J, dtype=float).ravel()), tuple(normals.ravel()), layout)
-
-
-def panel_dipole(q, sun_gcrf, lit, panels, normals):
-    """Dipole (A m^2, body) of the sunlit faces: ``Σ_f d_f max(0, n_f · A(q) s) lit``.
-
-    ``panels`` the face dipoles stacked (..., 3F), ``normals`` (F, 3) numeric unit
-    normals, body axes; numpy (batch on the last axis) or CasADi (``max`` has the
-    subgradient 0/1 at the terminator).
-    """
-    s_body = att.split(att.rotate(q, sun_gcrf), 3)
-    symbolic = att.is_symbolic(s_body[0])
-    pan = att.split(panels, 3 * len(normals))
-    out = [0.0 * s_body[0]] * 3
-    for f, nf in enumerate(normals):
-        c = sum(float(nf[i]) * s_body[i] for i in range(3))
-        c = (ca.fmax(c, 0.0) if symbolic else np.maximum(c, 0.0)) * lit
-        out = [out[i] + pan[3 * f + i] * c for i in range(3)]
-    return att.join(out) if symbolic else np.stack(out, axis=-1)
 
 
 @lru_cache(maxsize=16)
@@ -415,13 +397,6 @@ def _models(settings: EkfSettings) -> list[FilterModel]:
 # --------------------------------------------------------------------------- environment on the step grid
 
 
-def _sun_and_light(arc: Arc, t_s: np.ndarray, r_gcrf_km: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sun unit vector (M, 3), GCRF, and illumination 1 − eclipse fraction (M,) at times t_s (M,)."""
-    sun_km = sun_position_gcrf_km(add_seconds(arc.epoch0, np.asarray(t_s, dtype=float)))
-    lit = 1.0 - eclipse_fraction(r_gcrf_km, sun_km)
-    return sun_km / np.linalg.norm(sun_km, axis=1, keepdims=True), lit
-
-
 @dataclass(frozen=True)
 class StepGrid:
     """Prediction steps through every reading, at most ``max_step_s`` long.
@@ -456,7 +431,7 @@ def step_grid(arc: Arc, max_step_s: float) -> StepGrid:
         grid[at[i]:at[i + 1] + 1] = np.linspace(t[i], t[i + 1], nsub[i] + 1)
     if inner.any():
         b[inner], r[inner] = arc.env_at(grid[inner])
-    sun, lit = _sun_and_light(arc, grid, r)
+    sun, lit = sun_and_light(arc.epoch0, grid, r)
     return StepGrid(grid, b, r, sun, lit, at)
 
 

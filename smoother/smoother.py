@@ -41,6 +41,7 @@ from .arc import Arc
 from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings
+from .sun import sun_and_light
 
 W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
 C_SCALE = 100.0            # offsets k·ΔB in units of 100 sensor units
@@ -129,6 +130,22 @@ class Model:
     dipole_knots_s: np.ndarray  # (nm,)
     bias_knots_s: np.ndarray    # (nc,)
     torque: bool
+    normals: tuple = ()         # unit outward normals of the faces with a panel dipole (panels model), body axes
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.normals)
+
+
+def dipole_densities(settings: SmootherSettings) -> tuple[float, float]:
+    """The dipole's walk density (A m²/√s) and integrated-walk density (A m²/s^1.5, 0: none) of the settings.
+
+    Without the faces the walk alone (``sigma_dipole_Am2``); with them
+    (``panels``) the [ekf] panels model's slow walk plus a drifting rate.
+    """
+    if settings.panels:
+        return settings.panels_sigma_dipole_Am2, settings.panels_sigma_dipole_accel
+    return settings.sigma_dipole_Am2, 0.0
 
 
 def _pseudo_huber_root(r, delta):
@@ -197,11 +214,14 @@ _SOLVERS: dict = {}
 MAX_CACHED_PROBLEMS = 24
 
 
-def _interval_function(inertia: dyn.Inertia, S: int) -> ca.Function:
+def _interval_function(inertia: dyn.Inertia, S: int, normals: tuple = ()) -> ca.Function:
     """One shooting interval: S RK4 slots from x0, readings residuals at each slot.
 
     Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, dt (S),
-    b (3, S+1) nT, r (3, S+1) km, onehot (3, S), y (S), w (S) reading weight 0/1.
+    b (3, S+1) nT, r (3, S+1) km, onehot (3, S), y (S), w (S) reading weight 0/1,
+    d (3F) face dipoles A m², sun (3, S) Sun unit vector GCRF and lit (S)
+    illumination at each slot's start (the faces' dipole is held over a slot,
+    evaluated at its first state, as the filter's is over a step).
     Outputs: x_end (7), e (S) raw residuals (y − ŷ)·w, xs (7, S) slot states.
     """
     x0 = ca.SX.sym("x0", 7)
@@ -215,14 +235,19 @@ def _interval_function(inertia: dyn.Inertia, S: int) -> ca.Function:
     oh = ca.SX.sym("oh", 3, S)
     y = ca.SX.sym("y", S)
     w = ca.SX.sym("w", S)
+    nf = len(normals)
+    d = ca.SX.sym("d", 3 * nf)
+    sun = ca.SX.sym("sun", 3, S)
+    lit = ca.SX.sym("lit", S)
     x = x0
     es, xs = [], []
     for s in range(S):
-        x = dyn.rk4_step(x, dt[s], m, b[:, s], b[:, s + 1], r[:, s], r[:, s + 1], tau, inertia)
+        m_s = m + dyn.panel_dipole(x[:4], sun[:, s], lit[s], d, normals) if nf else m
+        x = dyn.rk4_step(x, dt[s], m_s, b[:, s], b[:, s + 1], r[:, s], r[:, s + 1], tau, inertia)
         yhat = dyn.reading(x[:4], b[:, s + 1], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
         es.append(w[s] * (y[s] - yhat))
         xs.append(x)
-    return ca.Function("interval", [x0, m, tau, k, c, dt, b, r, oh, y, w],
+    return ca.Function("interval", [x0, m, tau, k, c, dt, b, r, oh, y, w, d, sun, lit],
                        [x, ca.vertcat(*es), ca.horzcat(*xs)])
 
 
@@ -277,7 +302,7 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
 
 
 def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
-           dipole_on: bool, threads: int = 1, patterns: dict | None = None) -> _Problem:
+           dipole_on: bool, threads: int = 1, patterns: dict | None = None, normals: tuple = ()) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -288,17 +313,22 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     ~20 directions instead of one per global unknown (measured on a 1-h arc:
     jac_g 0.8 s -> see docs/design/smoother.md).  Every function of the
     solution (residuals, slots, Jacobians for the covariance) takes the
-    unlifted w; the solver's vector is w followed by the copies.
+    unlifted w; the solver's vector is w followed by the copies.  The face
+    dipoles D of the panels model (3 per face, constant over the arc) are
+    not lifted: 3F dense columns cost 3F directions, as copies would.
     """
     t0 = time.perf_counter()
-    interval = _interval_function(inertia, S)
+    nf = len(normals)
+    interval = _interval_function(inertia, S, normals)
     F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
     X = ca.MX.sym("X", 7, M + 1)
     ks = ca.MX.sym("k_s")
     C = ca.MX.sym("C", 3, nc)
     Md = ca.MX.sym("Md", 3, nm) if dipole_on else ca.MX(3, 0)
     Tq = ca.MX.sym("T", 3, M) if torque else ca.MX(3, 0)
-    parts = [ca.vec(X), ks, ca.vec(C)] + ([ca.vec(Md)] if dipole_on else []) + ([ca.vec(Tq)] if torque else [])
+    D = ca.MX.sym("D", 3 * nf)
+    parts = [ca.vec(X), ks, ca.vec(C)] + ([ca.vec(Md)] if dipole_on else []) + ([ca.vec(Tq)] if torque else []) \
+        + ([D] if nf else [])
     wvec = ca.vertcat(*parts)
     # the per-interval copies (scaled like their originals)
     Kl = ca.MX.sym("K_l", 1, M)
@@ -313,11 +343,15 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
+        "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
         # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0)),
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
         "z0_mean": ca.MX.sym("z0_mean", 14), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14, 14),
         "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
+        # panels model: Sun direction and illumination at the slots' starts, prior sigma of a face dipole
+        "sun": ca.MX.sym("sun", 3, S * M if nf else 0), "lit": ca.MX.sym("lit", S if nf else 0, M if nf else 0),
+        "prior_panel": ca.MX.sym("prior_panel"),
     }
     shapes = {"Wc": (M, nc), "Wm": (M, max(nm, 1)), "Wc0": (nc, 1), "Wm0": (max(nm, 1), 1)}
     Wmat = {n: ca.MX(_sparsity(shapes[n], patterns[n]), P[n]) for n in shapes}
@@ -333,17 +367,28 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     g_lift = lifted - lifted_of_w
     m_int = M_SCALE_AM2 * Ml if dipole_on else ca.MX.zeros(3, M)
     tau_int = Tq * P["prior_tau"] if torque else ca.MX.zeros(3, M)
+    d_int = ca.repmat(M_SCALE_AM2 * D, 1, M) if nf else ca.MX(0, M)
+    sun_int = P["sun"] if nf else ca.MX(3, S * M)
+    lit_int = P["lit"] if nf else ca.MX(S, M)
     x_end, e_raw, xs = F(Xphys[:, :M], m_int, tau_int, P["k_ref"] * Kl, C_SCALE * Cl, P["dt"],
-                         P["b"], P["r"], P["oh"], P["y"], P["w"])
+                         P["b"], P["r"], P["oh"], P["y"], P["w"], d_int, sun_int, lit_int)
     r_norm = ca.vec(e_raw) / P["sigma"]
     e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
     e_terms = [e_read]
     if nc > 1:
         e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
-    if dipole_on and nm > 1:
+    accel = dipole_densities(settings)[1] > 0
+    if dipole_on and nm > 1 and not (accel and nm > 2):
         e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))
+    if dipole_on and nm > 2 and accel:
+        # walk plus integrated random walk: each change of slope between consecutive knot spacings
+        # (slope_m = 1/spacing); its prior sigma in prior_m2 holds both (`_parameters`)
+        slopes = ca.diff(Md, 1, 1) * ca.repmat(P["slope_m"].T, 3, 1)
+        e_terms.append(ca.vec(ca.diff(slopes, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m2"].T, 3, 1)))
     if torque:
         e_terms.append(ca.vec(Tq))
+    if nf:
+        e_terms.append(D * M_SCALE_AM2 / P["prior_panel"])
     c0 = C_SCALE * ca.mtimes(C, Wmat["Wc0"])
     m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
     z0 = ca.vertcat(Xphys[:, 0], k, c0, m0)
@@ -370,7 +415,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     index = {}
     o = 0
     for name, size in [("X", 7 * (M + 1)), ("k", 1), ("C", 3 * nc), ("Md", 3 * nm if dipole_on else 0),
-                       ("T", 3 * M if torque else 0)]:
+                       ("T", 3 * M if torque else 0), ("D", 3 * nf)]:
         index[name] = slice(o, o + size)
         o += size
     # functions of the unlifted w: the copies substituted by what they equal
@@ -399,7 +444,8 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     nm = len(model.dipole_knots_s) if dipole_on else 0
     threads = eval_threads()
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-           settings.robust, settings.hessian, settings.max_iter, dipole_on, threads)
+           settings.robust, settings.hessian, settings.max_iter, dipole_on, threads, model.normals,
+           dipole_densities(settings)[1] > 0)
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
     if key in _SOLVERS:
@@ -408,7 +454,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
         while len(_SOLVERS) >= MAX_CACHED_PROBLEMS:      # a long sweep meets many shapes: bound the memory
             _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
-                               settings, dipole_on, threads=threads, patterns=patterns)
+                               settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals)
     return _SOLVERS[key]
 
 
@@ -436,12 +482,13 @@ class Prior:
 
 @dataclass
 class Initial:
-    """A starting point: states at the node times (M+1, 7), k, c (3) offsets, dipole knots (nm, 3)."""
+    """A starting point: states at the node times (M+1, 7), k, c (3) offsets, dipole knots (nm, 3), faces (F, 3)."""
 
     x_nodes: np.ndarray
     k: float
     c_knots: np.ndarray
     m_knots: np.ndarray
+    d_faces: np.ndarray | None = None       # None: zero
 
 
 @dataclass
@@ -450,8 +497,8 @@ class Solution:
 
     ``x_nodes`` (M+1, 7); ``k``; ``c_knots`` (nc, 3) offsets k·ΔB (sensor
     units); ``m_knots`` (nm, 3) A m²; ``tau`` (M, 3) N m; ``x_slots`` (M, S, 7);
-    ``e_raw`` (M, S) raw residuals at the slots; ``cov`` (n_w, n_w) covariance of
-    the scaled unknowns; ``chi2`` per reading; timings and IPOPT status.
+    ``e_raw`` (M, S) raw residuals at the slots; ``d_faces`` (F, 3) face dipoles
+    A m² (panels model; F = 0 without); ``chi2`` per reading; timings and IPOPT status.
     """
 
     layout: Layout
@@ -473,6 +520,7 @@ class Solution:
     w_opt: np.ndarray
     p_val: np.ndarray
     problem: _Problem = field(repr=False)
+    d_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
@@ -498,18 +546,35 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     dkc = np.diff(model.bias_knots_s)
     prior_c = settings.sigma_bias_nT * k_ref * np.sqrt(np.maximum(dkc, 1e-9)) if len(dkc) else np.zeros(0)
     dkm = np.diff(model.dipole_knots_s) if model.dipole == "linear" else np.zeros(0)
-    prior_m = settings.sigma_dipole_Am2 * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
+    walk, accel = dipole_densities(settings)
+    prior_m = walk * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
     if model.dipole != "none" and len(model.dipole_knots_s) > 1 and len(prior_m) == 0:
         prior_m = np.full(len(model.dipole_knots_s) - 1, 1.0)
+    nm = len(model.dipole_knots_s) if model.dipole != "none" else 0
+    slope_m = 1.0 / np.maximum(dkm, 1e-9) if len(dkm) else np.ones(max(nm - 1, 0))
+    # the change of slope at a knot: the integrated walk's q² (h1 + h2)/2 plus the walk's σ² (1/h1 + 1/h2)
+    # (consecutive changes of a walk's slope are correlated; the prior treats them as independent)
+    if len(dkm) > 1:
+        h1, h2 = np.maximum(dkm[:-1], 1e-9), np.maximum(dkm[1:], 1e-9)
+        prior_m2 = np.sqrt(accel ** 2 * 0.5 * (h1 + h2) + walk ** 2 * (1.0 / h1 + 1.0 / h2))
+    else:
+        prior_m2 = np.ones(max(nm - 2, 0))
     tau_sigma = settings.sigma_torque_Nm / np.sqrt(settings.shooting_interval_s)
+    if model.n_faces:
+        sun, lit = sun_and_light(arc.epoch0, bound_t[:, :S].ravel(), r[:, :S].reshape(-1, 3))
+        sun, lit = sun.T, lit.reshape(M, S).T
+    else:
+        sun, lit = np.zeros((3, 0)), np.zeros((0, 0))
     vals = {
         "dt": layout.dt_s.T, "b": b.reshape(-1, 3).T, "r": r.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
         "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
         "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
+        "slope_m": slope_m, "prior_m2": prior_m2,
         "z0_mean": prior.mean, "z0_sqrt_info": prior.sqrt_info,
         "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
         "Wm0": (hat_weights(layout.node_t_s[:1], model.dipole_knots_s)[0] if model.dipole != "none"
                 else np.zeros(1)),
+        "sun": sun, "lit": lit, "prior_panel": settings.sigma_panel_Am2,
     }
     for n in ("Wc", "Wm", "Wc0", "Wm0"):
         vals[n] = _nonzeros(vals[n], prob.wshapes[n], prob.patterns[n])
@@ -526,6 +591,8 @@ def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> 
     w0[prob.index["C"]] = (np.asarray(init.c_knots) / C_SCALE).ravel()
     if model.dipole != "none":
         w0[prob.index["Md"]] = (np.asarray(init.m_knots) / M_SCALE_AM2).ravel()
+    if model.n_faces and init.d_faces is not None and len(init.d_faces) == model.n_faces:
+        w0[prob.index["D"]] = (np.asarray(init.d_faces) / M_SCALE_AM2).ravel()
     return w0
 
 
@@ -557,6 +624,7 @@ def _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s) -> Solution
     c = w[prob.index["C"]].reshape(-1, 3) * C_SCALE
     m = w[prob.index["Md"]].reshape(-1, 3) * M_SCALE_AM2 if model.dipole != "none" else np.zeros((1, 3))
     tau = w[prob.index["T"]].reshape(M, 3) if model.torque else np.zeros((M, 3))
+    d_faces = w[prob.index["D"]].reshape(-1, 3) * M_SCALE_AM2
     e_raw, E = prob.residual_fn(w, p)
     e_raw = np.array(e_raw).ravel().reshape(M, S)
     xs = np.array(prob.slots_fn(w, p)).reshape(7, M, S).transpose(1, 2, 0)
@@ -566,7 +634,7 @@ def _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s) -> Solution
                     x_slots=xs, e_raw=e_raw, status=stats.get("return_status", "unknown"),
                     success=bool(stats.get("success", False)), iterations=int(stats.get("iter_count", -1)),
                     chi2=chi2, cost=float(0.5 * np.sum(np.square(np.array(E)))), build_s=prob.build_s,
-                    solve_s=solve_s, w_opt=w, p_val=p, problem=prob)
+                    solve_s=solve_s, w_opt=w, p_val=p, problem=prob, d_faces=d_faces)
 
 
 def _theta_map(q: np.ndarray) -> np.ndarray:
@@ -676,7 +744,18 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     long_enough = (t1_s - t0_s) >= 2 * settings.bias_knot_s
     bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
-    return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0)
+    normals = ()
+    if settings.panels:
+        nrm = np.asarray(settings.panel_normals_body, dtype=float).reshape(-1, 3)
+        lengths = np.linalg.norm(nrm, axis=1)
+        if len(nrm) == 0 or np.any(lengths == 0):
+            from .errors import SettingsError
+
+            raise SettingsError(None, f"[smoother] panel_normals_body needs non-zero normals, got "
+                                f"{settings.panel_normals_body!r}")
+        normals = tuple(tuple(float(v) for v in row) for row in nrm / lengths[:, None])
+    return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0,
+                 normals=normals)
 
 
 def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
@@ -706,7 +785,7 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
     c_k = _values_at(prev.model.bias_knots_s, prev.c_knots, model.bias_knots_s)
     m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s) if has_dipole
            else np.zeros((len(model.dipole_knots_s), 3)))
-    return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k)
+    return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k, d_faces=prev.d_faces)
 
 
 def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
@@ -861,6 +940,39 @@ def _param_series(knots_s, values, cov_block, constant) -> ParameterSeries:
                            constant=constant)
 
 
+def _dipole_with_faces(sol: Solution, cov: np.ndarray, arc: Arc, t_s: np.ndarray,
+                       q: np.ndarray) -> tuple[ParameterSeries, dict]:
+    """The whole dipole at the readings (walk plus sunlit faces) with 1-sigma, and the faces' record.
+
+    The sigma is that of the linear map from the dipole knots and face dipoles
+    (the attitude's share, through the faces' cosines, is left out).
+    """
+    ix, model = sol.problem.index, sol.model
+    normals = np.asarray(model.normals, dtype=float)
+    _, r = arc.env_at(t_s)
+    sun, lit = sun_and_light(arc.epoch0, t_s, r)
+    s_body = np.asarray(att.rotate(q, sun))
+    cosines = np.maximum(s_body @ normals.T, 0.0) * lit[:, None]                 # (R, F)
+    value = np.einsum("rf,fa->ra", cosines, sol.d_faces)
+    W = None
+    if model.dipole != "none":
+        W = hat_weights(t_s, model.dipole_knots_s)                              # (R, nm)
+        value = value + W @ sol.m_knots
+    sig = np.empty_like(value)
+    for a in range(3):
+        cols = [ix["D"].start + 3 * np.arange(len(normals)) + a]
+        A = [cosines]
+        if W is not None:
+            cols.append(ix["Md"].start + 3 * np.arange(W.shape[1]) + a)
+            A.append(W)
+        cols, A = np.concatenate(cols), np.hstack(A) * M_SCALE_AM2
+        sig[:, a] = np.sqrt(np.maximum(np.sum((A @ cov[np.ix_(cols, cols)]) * A, axis=1), 0.0))
+    idd = ix["D"]
+    faces = {"normals_body": normals.tolist(), "value": sol.d_faces.tolist(),
+             "sigma": (np.sqrt(np.maximum(np.diag(cov[idd, idd]), 0.0)) * M_SCALE_AM2).reshape(-1, 3).tolist()}
+    return ParameterSeries(t_s=np.asarray(t_s, float), value=value, sigma=sig, constant=False), faces
+
+
 def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> Estimate:
     """Turn a solution into an `Estimate` at every reading of the arc, with covariances."""
     cov = covariance(sol)
@@ -889,7 +1001,11 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
             g[ik] = -sol.c_knots[j, a] * kref / sol.k ** 2
             sig_b[j, a] = np.sqrt(max(g @ cov @ g, 0.0))
     bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
-    if sol.model.dipole != "none":
+    stats = dict(stats)
+    if sol.model.n_faces:
+        dip, faces = _dipole_with_faces(sol, cov, arc, arc.t_s[ridx], q)
+        stats["panel_dipoles_Am2"] = faces
+    elif sol.model.dipole != "none":
         im = ix["Md"]
         dip = _param_series(sol.model.dipole_knots_s, sol.m_knots,
                             cov[im, im] * M_SCALE_AM2 ** 2, sol.model.dipole == "constant")

@@ -19,7 +19,7 @@ import erfa
 import numpy as np
 
 from smoother.constants import AU_KM, R_EARTH_KM, R_SUN_KM
-from smoother.times import julian_date_tt
+from smoother.times import add_seconds, julian_date_tt
 
 
 #: Spacing of the grid on which ``epv00`` is evaluated and interpolated, ns (1 h).
@@ -116,3 +116,10 @@ def eclipse_fraction(r_gcrf_km: np.ndarray, sun_gcrf_km: np.ndarray) -> np.ndarr
 def in_eclipse(r_gcrf_km: np.ndarray, sun_gcrf_km: np.ndarray) -> np.ndarray:
     """True where more than half of the Sun's disk is hidden by the Earth (N,) bool; see ``eclipse_fraction``."""
     return eclipse_fraction(r_gcrf_km, sun_gcrf_km) > 0.5
+
+
+def sun_and_light(epoch0: np.datetime64, t_s: np.ndarray, r_gcrf_km: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sun unit vector (M, 3), GCRF, and illumination 1 − eclipse fraction (M,) at ``t_s`` (M,) s after ``epoch0``."""
+    sun_km = sun_position_gcrf_km(add_seconds(epoch0, np.asarray(t_s, dtype=float)))
+    lit = 1.0 - eclipse_fraction(np.asarray(r_gcrf_km, dtype=float), sun_km)
+    return sun_km / np.linalg.norm(sun_km, axis=1, keepdims=True), lit

@@ -163,7 +163,8 @@ def save_checkpoint(folder: Path, r: WindowResult, key: str) -> None:
     meta = {"key": key, "version": CHECKPOINT_VERSION, "window": dataclasses.asdict(r.window),
             "accepted": r.accepted, "record": r.record, "k": r.k, "sigma_k": r.sigma_k, "k_ref": r.k_ref,
             "solver_stats": r.solver_stats,
-            "model": None if r.model is None else {"dipole": r.model.dipole, "torque": r.model.torque}}
+            "model": None if r.model is None else {"dipole": r.model.dipole, "torque": r.model.torque,
+                                                        "normals": [list(n) for n in r.model.normals]}}
     arrays = {"t_s": r.t_s, "q": r.q, "omega": r.omega, "cov_att": r.cov_att, "sigma_omega": r.sigma_omega,
               "residual": r.residual, **_series_arrays("bias", r.bias), **_series_arrays("dipole", r.dipole),
               "meta": np.frombuffer(json.dumps(meta, default=float).encode(), dtype=np.uint8)}
@@ -195,7 +196,8 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
             w_opt = p_val = None
             if "w_opt" in z.files:
                 model = sm.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
-                                 bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"])
+                                 bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"],
+                                 normals=tuple(tuple(n) for n in meta["model"].get("normals", ())))
                 w_opt, p_val = z["w_opt"], z["p_val"]
             out.append(WindowResult(window=Window(**meta["window"]), accepted=meta["accepted"],
                                     record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],

@@ -103,13 +103,14 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
 
 
-@pytest.mark.parametrize("knotted", [False, True], ids=["constant", "knotted-bias-and-dipole"])
-def test_casadi_jacobians_match_finite_differences(short_case, knotted):
+@pytest.mark.parametrize("knotted, panels", [(False, False), (True, False), (True, True)],
+                         ids=["constant", "knotted-bias-and-dipole", "knotted-with-panel-faces"])
+def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
     """Residual, constraint and slot-state Jacobians (chained through the lifted copies) against central differences."""
     case, arc, truth = short_case
     if knotted:
         settings = SmootherSettings(robust="huber", dipole="linear", dipole_knot_s=40.0, bias="linear",
-                                    bias_knot_s=40.0)
+                                    bias_knot_s=40.0, panels=panels)
     else:
         settings = SmootherSettings(robust="huber", dipole="constant")
     sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
@@ -118,6 +119,8 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted):
     assert (len(model.dipole_knots_s) > 2 and len(model.bias_knots_s) > 2) == knotted
     prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
     init = _truth_initial(sub, truth, layout, model)
+    if panels:
+        init.d_faces = 0.01 * np.random.default_rng(2).standard_normal((model.n_faces, 3))
     p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
     w = sm._pack(prob, init, init.k, model, layout.M) + 1e-3 * np.random.default_rng(0).standard_normal(prob.n_w)
     jacobians = {
@@ -127,7 +130,11 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted):
     }
     rng = np.random.default_rng(1)
     globals_ = np.arange(prob.index["k"].start, prob.index["Md"].stop)     # k, every offset and dipole knot
-    cols = np.concatenate([rng.choice(prob.index["X"].stop, size=8, replace=False), globals_])
+    faces = np.arange(prob.index["D"].start, prob.index["D"].stop)          # the face dipoles (panels)
+    assert len(faces) == 18 * panels
+    if panels:   # the arc is sunlit: the faces turn the body, so the readings depend on them
+        assert np.all(np.abs(jacobians["E"][0][:, faces]).max(axis=0) > 1e-6)
+    cols = np.concatenate([rng.choice(prob.index["X"].stop, size=8, replace=False), globals_, faces])
     for name, (J, fun) in jacobians.items():
         for col in cols:
             h = 1e-6
@@ -213,3 +220,42 @@ def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
         chosen[name] = choice["chosen"]
         assert choice["flexible_chi2_robust"] < choice["rigid_chi2_robust"] + 1e-9
     assert chosen == {"consistent": "rigid", "drifting": "flexible"}
+
+
+def test_the_panels_model_follows_a_sunlit_face_dipole(tmp_path):
+    """Truth with a dipole per sunlit face: the panels model fits it to the noise, the walk alone cannot.
+
+    Truth-initialised solves of a 30-min sunlit arc (the simulator's face dipoles of 0.02 A m² scale
+    turn the body; nothing else varies): with the faces the attitude error is that of a
+    model-consistent arc and the whole dipole at the readings within 3 sigma of the truth's.
+    (On 10 min the 21 dipole unknowns leave the attitude at ~1 deg, as its sigma says.)
+    """
+    spec = SPEC.format(duration=1801.0).replace("panel_Am2 = 0.0", "panel_Am2 = 0.02")
+    (tmp_path / "spec.toml").write_text(spec)
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    idx = np.searchsorted(truth.t_s, arc.t_s - 1e-6)
+    assert np.ptp(truth.dipole_Am2[idx], axis=0).max() > 0.01           # the faces do vary the dipole
+    out = {}
+    for panels in (False, True):
+        settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, panels=panels)
+        layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+        model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+        sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
+                       layout=layout)
+        assert sol.success, sol.status
+        est = sm.to_estimate(sol, arc, 1.0, "smoother", {})
+        err = np.degrees(att.error_angle_rad(est.q, truth.q[np.searchsorted(truth.t_s, est.t_s - 1e-6)]))
+        out[panels] = (np.sqrt(np.mean(err ** 2)), sol.chi2, est)
+    rms_walk, chi2_walk, _ = out[False]
+    rms_faces, chi2_faces, est = out[True]
+    assert chi2_faces == pytest.approx(1.0, abs=0.1)
+    assert chi2_walk > 2.0                                       # a constant dipole cannot follow the faces
+    assert rms_faces < 5 * one_hundredth_deg and rms_faces < rms_walk / 10
+    assert rms_faces < 3 * np.degrees(np.median(est.sigma_att_rad))
+    m_err = est.dipole_Am2.at(est.t_s) - truth.dipole_Am2[np.searchsorted(truth.t_s, est.t_s - 1e-6)]
+    assert np.mean(np.abs(m_err) < 3 * est.dipole_Am2.sigma + 1e-4) > 0.95
+    faces = est.stats["panel_dipoles_Am2"]
+    assert np.shape(faces["value"]) == (6, 3) and np.all(np.asarray(faces["sigma"]) > 0)
