@@ -42,18 +42,20 @@ class SmootherSettings:
     sigma_torque_Nm: float = _f(1e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
                                 "interval gets a constant torque of prior 1-sigma density / sqrt(interval) "
                                 "(same meaning and default as [ekf]); 0 switches it off", minimum=0.0)
-    panels: bool = _f(False, "add a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) (1 - eclipse), "
-                      "constant over the arc and estimated with the rest (the [ekf] panels model's faces); the "
-                      "dipole's random walk then only carries what the faces do not explain")
+    panels: str = _f("off", "face dipoles: on adds a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) "
+                     "(1 - eclipse), constant over the arc and estimated with the rest, and slows the dipole's "
+                     "walk to the panels densities (the MAP of the [ekf] panels model); auto lets the filter bank's "
+                     "innovation likelihood choose between that and the walk model over the arc (single arcs; "
+                     "windowed runs take the walk); off: the walk model", choices=("off", "on", "auto"))
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
-        "outward normals of the faces whose solar-cell currents make a dipole (panels = true), body axes")
+        "outward normals of the faces whose solar-cell currents make a dipole (panels = on), body axes")
     sigma_panel_Am2: float = _f(0.01, "prior 1-sigma of each component of each face's dipole at normal incidence, "
                                 "A m^2 (same meaning and default as [ekf])", minimum=0.0, exclusive_minimum=True)
-    panels_sigma_dipole_Am2: float = _f(3e-5, "dipole random-walk density when panels = true (the faces carry the "
+    panels_sigma_dipole_Am2: float = _f(3e-5, "dipole random-walk density when panels = on (the faces carry the "
                                         "fast part), A m^2 / sqrt(s) (same meaning and default as [ekf])",
                                         minimum=0.0, exclusive_minimum=True)
-    panels_sigma_dipole_accel: float = _f(3e-6, "when panels = true, density of the noise driving the dipole's rate "
+    panels_sigma_dipole_accel: float = _f(3e-6, "when panels = on, density of the noise driving the dipole's rate "
                                           "(an integrated random walk on top of the walk), A m^2 / s^1.5: the prior "
                                           "is then on each change of the piecewise-linear dipole's slope at a knot "
                                           "(1-sigma from both densities); 0: the walk alone (same meaning and "

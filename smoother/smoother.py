@@ -141,9 +141,9 @@ def dipole_densities(settings: SmootherSettings) -> tuple[float, float]:
     """The dipole's walk density (A m²/√s) and integrated-walk density (A m²/s^1.5, 0: none) of the settings.
 
     Without the faces the walk alone (``sigma_dipole_Am2``); with them
-    (``panels``) the [ekf] panels model's slow walk plus a drifting rate.
+    (``panels = "on"``) the [ekf] panels model's slow walk plus a drifting rate.
     """
-    if settings.panels:
+    if settings.panels == "on":
         return settings.panels_sigma_dipole_Am2, settings.panels_sigma_dipole_accel
     return settings.sigma_dipole_Am2, 0.0
 
@@ -745,7 +745,9 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
     normals = ()
-    if settings.panels:
+    if settings.panels == "auto":
+        raise ValueError("panels = auto must be resolved (choose_panels) before a model is made")
+    if settings.panels == "on":
         nrm = np.asarray(settings.panel_normals_body, dtype=float).reshape(-1, 3)
         lengths = np.linalg.norm(nrm, axis=1)
         if len(nrm) == 0 or np.any(lengths == 0):
@@ -1041,6 +1043,13 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
+    panels_choice = None
+    if settings.panels == "auto":
+        settings, panels_choice = choose_panels(arc, inertia, settings, sd)
+        events.append(f"process model by the filter bank's innovation likelihood: "
+                      f"{'panels' if settings.panels == 'on' else 'walk'} (log-likelihood panels "
+                      f"{panels_choice['log_likelihood']['panels']:.1f}, walk "
+                      f"{panels_choice['log_likelihood']['walk']:.1f})")
     best = None
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
@@ -1104,7 +1113,8 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
         "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
-        "accepted": accepted, "model_choice": choice,
+        "accepted": accepted, "model_choice": choice, "panels_choice": panels_choice,
+        "panels": settings.panels,
     }
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
@@ -1119,6 +1129,36 @@ SEED_RMS_HOPELESS = 4.0
 #: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones
 #: at 1-7 with the flare case's drifting bias and varying dipole (docs/design/smoother.md).
 STAGE_CHI2 = 10.0
+
+
+def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd) -> tuple[SmootherSettings, dict]:
+    """Resolve ``panels = "auto"``: the faces when the filter with them explains the readings better.
+
+    The filter's log-likelihood of its innovations (prediction-error
+    decomposition) is the evidence of each state-space model, priors and all,
+    where a chi-square of the smoother's fit would favour the more flexible
+    one; the smoother then computes the MAP estimate of the chosen model.  The
+    walk and panels filters run with the smoother's densities (and the same
+    reading sigma), each from the likeliest of the DE seed and the filter's
+    blind roll hypotheses (a seed in a wrong basin made both filters diverge).
+    """
+    from . import ekf
+    from .settings import EkfSettings
+
+    es = EkfSettings(sigma_torque_Nm=settings.sigma_torque_Nm,
+                     sigma_dipole_Am2=settings.sigma_dipole_Am2, sigma_bias_nT=settings.sigma_bias_nT,
+                     panel_normals_body=settings.panel_normals_body, sigma_panel_Am2=settings.sigma_panel_Am2,
+                     panels_sigma_dipole_Am2=settings.panels_sigma_dipole_Am2,
+                     panels_sigma_dipole_accel=settings.panels_sigma_dipole_accel)
+    t0 = time.perf_counter()
+    scale = ekf.calibrate_scale(arc)[0]      # as `smoother run --method ekf`: its offsets start the blind rolls
+    ll = {}
+    for kind in ("walk", "panels"):
+        est = ekf.run_ekf(arc, inertia, dataclasses.replace(es, dipole_model=kind), scale, seed=sd)
+        ll[kind] = float(est.stats["log_likelihood"])
+    use = ll["panels"] > ll["walk"]
+    record = {"chosen": "panels" if use else "walk", "log_likelihood": ll, "wall_s": time.perf_counter() - t0}
+    return dataclasses.replace(settings, panels="on" if use else "off"), record
 
 
 def rigid_settings(settings: SmootherSettings) -> SmootherSettings:

@@ -381,6 +381,9 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     from tqdm import tqdm
 
     t_all = time.perf_counter()
+    if settings.panels == "auto":
+        # one process model for every window (arrival costs and seams compare like with like)
+        settings = dataclasses.replace(settings, panels="off")
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)

@@ -110,7 +110,7 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
     case, arc, truth = short_case
     if knotted:
         settings = SmootherSettings(robust="huber", dipole="linear", dipole_knot_s=40.0, bias="linear",
-                                    bias_knot_s=40.0, panels=panels)
+                                    bias_knot_s=40.0, panels="on" if panels else "off")
     else:
         settings = SmootherSettings(robust="huber", dipole="constant")
     sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
@@ -240,7 +240,8 @@ def test_the_panels_model_follows_a_sunlit_face_dipole(tmp_path):
     assert np.ptp(truth.dipole_Am2[idx], axis=0).max() > 0.01           # the faces do vary the dipole
     out = {}
     for panels in (False, True):
-        settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, panels=panels)
+        settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0,
+                                    panels="on" if panels else "off")
         layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
         model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
         sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
@@ -259,3 +260,25 @@ def test_the_panels_model_follows_a_sunlit_face_dipole(tmp_path):
     assert np.mean(np.abs(m_err) < 3 * est.dipole_Am2.sigma + 1e-4) > 0.95
     faces = est.stats["panel_dipoles_Am2"]
     assert np.shape(faces["value"]) == (6, 3) and np.all(np.asarray(faces["sigma"]) > 0)
+
+
+@pytest.mark.parametrize("dipole, expected", [
+    ("panel_Am2 = 0.02", "panels"),
+    ("variation_fraction = 1.0\nvariation_period_s = 300.0", "walk"),
+], ids=["face-dipoles", "fast-varying-dipole"])
+def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, dipole, expected):
+    """``panels = "auto"``: the faces where the dipole follows the Sun on the faces, the walk where it varies fast."""
+    from smoother.seed import search
+
+    spec = SPEC.format(duration=1801.0)
+    spec = spec.replace("variation_fraction = 0.0", "variation_fraction = 0.0" if "variation" not in dipole else "")
+    spec = spec.replace("panel_Am2 = 0.0", dipole if "panel" in dipole else "panel_Am2 = 0.0\n" + dipole)
+    (tmp_path / "spec.toml").write_text(spec)
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc = build_arc(case)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    sd = search(arc, inertia, SeedSettings())
+    settings, record = sm.choose_panels(arc, inertia, SmootherSettings(panels="auto"), sd)
+    assert record["chosen"] == expected, record
+    assert settings.panels == ("on" if expected == "panels" else "off")
