@@ -45,8 +45,8 @@ class SmootherSettings:
     panels: str = _f("off", "face dipoles: on adds a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) "
                      "(1 - eclipse), constant over the arc and estimated with the rest, and slows the dipole's "
                      "walk to the panels densities (the MAP of the [ekf] panels model); auto lets the filter bank's "
-                     "innovation likelihood choose between that and the walk model over the arc (single arcs; "
-                     "windowed runs take the walk); off: the walk model", choices=("off", "on", "auto"))
+                     "innovation likelihood choose between that and the walk model over the arc (windowed runs: "
+                     "over the first window, for all); off: the walk model", choices=("off", "on", "auto"))
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
         "outward normals of the faces whose solar-cell currents make a dipole (panels = on), body axes")

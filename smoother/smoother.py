@@ -345,9 +345,9 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
-        # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0)),
+        # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces),
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
-        "z0_mean": ca.MX.sym("z0_mean", 14), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14, 14),
+        "z0_mean": ca.MX.sym("z0_mean", 14 + 3 * nf), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14 + 3 * nf, 14 + 3 * nf),
         "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
         # panels model: Sun direction and illumination at the slots' starts, prior sigma of a face dipole
         "sun": ca.MX.sym("sun", 3, S * M if nf else 0), "lit": ca.MX.sym("lit", S if nf else 0, M if nf else 0),
@@ -391,7 +391,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         e_terms.append(D * M_SCALE_AM2 / P["prior_panel"])
     c0 = C_SCALE * ca.mtimes(C, Wmat["Wc0"])
     m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
-    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0)
+    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     f = 0.5 * ca.sumsqr(E)
@@ -466,8 +466,9 @@ Z0_NAMES = ("q1", "q2", "q3", "q4", "wx", "wy", "wz", "k", "cx", "cy", "cz", "mx
 class Prior:
     """Arrival cost of a window: a Gaussian prior on z0 = (q, ω at the first node, k, c(t0), m(t0)).
 
-    ``mean`` (14,) physical units (rad/s, sensor units, A m²; order `Z0_NAMES`);
-    ``sqrt_info`` (14, 14) a square root R of the information (RᵀR = P⁻¹,
+    ``mean`` (14,) physical units (rad/s, sensor units, A m²; order `Z0_NAMES`), followed by
+    the face dipoles (3F, A m²) with the panels model; ``sqrt_info`` (14+3F, 14+3F) a
+    square root R of the information (RᵀR = P⁻¹,
     rank-deficient where a direction carries no information, e.g. the
     quaternion's norm).  Zero information switches the prior off.
     """
@@ -560,6 +561,13 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     else:
         prior_m2 = np.ones(max(nm - 2, 0))
     tau_sigma = settings.sigma_torque_Nm / np.sqrt(settings.shooting_interval_s)
+    nz = 14 + 3 * model.n_faces
+    z0_mean, z0_info = np.zeros(nz), np.zeros((nz, nz))
+    if prior.active:
+        if len(prior.mean) not in (14, nz):
+            raise ValueError(f"an arrival cost of {len(prior.mean)} components for a model with {nz}")
+        z0_mean[:len(prior.mean)] = prior.mean       # a 14-component prior leaves the faces free
+        z0_info[:len(prior.mean), :len(prior.mean)] = prior.sqrt_info
     if model.n_faces:
         sun, lit = sun_and_light(arc.epoch0, bound_t[:, :S].ravel(), r[:, :S].reshape(-1, 3))
         sun, lit = sun.T, lit.reshape(M, S).T
@@ -570,7 +578,7 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
         "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
         "slope_m": slope_m, "prior_m2": prior_m2,
-        "z0_mean": prior.mean, "z0_sqrt_info": prior.sqrt_info,
+        "z0_mean": z0_mean, "z0_sqrt_info": z0_info,
         "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
         "Wm0": (hat_weights(layout.node_t_s[:1], model.dipole_knots_s)[0] if model.dipole != "none"
                 else np.zeros(1)),
@@ -791,12 +799,12 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
 
 
 def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
-    """Linear map A (14, n_w): z(t) = A w of the state at node time ``t_s``, k, c(t) and m(t)."""
+    """Linear map A (14+3F, n_w): z(t) = A w of the state at node time ``t_s``, k, c(t), m(t) and the faces."""
     prob, lay, model = sol.problem, sol.layout, sol.model
     j = int(np.argmin(np.abs(lay.node_t_s - t_s)))
     if abs(lay.node_t_s[j] - t_s) > 1e-6:
         raise ValueError(f"t = {t_s} s is not a node of the solution")
-    A = np.zeros((14, prob.n_w))
+    A = np.zeros((14 + 3 * model.n_faces, prob.n_w))
     ix = prob.index
     scale = np.array([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S])
     for i in range(7):
@@ -810,6 +818,8 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
         wm = hat_weights(np.array([t_s]), model.dipole_knots_s)[0]
         for a in range(3):
             A[11 + a, ix["Md"].start + a + 3 * np.arange(len(wm))] = M_SCALE_AM2 * wm
+    faces = np.arange(3 * model.n_faces)
+    A[14 + faces, ix["D"].start + faces] = M_SCALE_AM2
     return A
 
 
@@ -832,7 +842,7 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     Linearised at the solution: the readings from ``t_s`` on get weight zero,
     one Gauss-Newton step of the constrained problem gives the filtered mean,
     and the top-left block of the KKT inverse its covariance (Bard 1974).
-    Returns the `Prior` and the covariance (14, 14) of z in physical units.
+    Returns the `Prior` and the covariance (14+3F, 14+3F) of z in physical units.
     """
     prob = sol.problem
     p = sol.p_val.copy()
@@ -849,7 +859,7 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     lu = spla.splu(K)
     A = _z0_map(sol, t_s)
     step = lu.solve(np.concatenate([-(J.T @ np.asarray(E).ravel()), -g]))[:n]
-    rhs = np.zeros((n + m, 14))
+    rhs = np.zeros((n + m, A.shape[0]))
     rhs[:n] = A.T
     cov = A @ lu.solve(rhs)[:n]
     cov = 0.5 * (cov + cov.T)

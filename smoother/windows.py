@@ -381,12 +381,17 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     from tqdm import tqdm
 
     t_all = time.perf_counter()
-    if settings.panels == "auto":
-        # one process model for every window (arrival costs and seams compare like with like)
-        settings = dataclasses.replace(settings, panels="off")
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)
+    panels_choice = None
+    if settings.panels == "auto" and windows:
+        # one process model for every window (arrival costs and seams compare like with like), chosen on
+        # the first window's readings; deterministic, so a resumed run chooses the same
+        from .seed import search
+
+        first = arc.slice(windows[0].start_s, windows[0].stop_s)
+        settings, panels_choice = sm.choose_panels(first, inertia, settings, search(first, inertia, seed_settings))
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
     done: list[WindowResult] = []
     if folder is not None:
@@ -441,8 +446,11 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         prev_sol = sol if r.accepted else None
         r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
     bar.close()
-    return _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
-                   t_all, len(done))
+    est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
+                  t_all, len(done))
+    est.stats["panels"] = settings.panels
+    est.stats["panels_choice"] = panels_choice
+    return est
 
 
 def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source, t_all,

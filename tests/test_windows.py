@@ -9,6 +9,7 @@ window differs from the batch solution by less than its own 1-sigma.
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -92,19 +93,28 @@ def _chain(arc, truth, inertia, settings, ws):
     layout = sm.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
     model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
     batch = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
-    return results, sm.to_estimate(batch, arc, 1.0, "smoother", {}), batch
+    return results, sm.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
 
 
-def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min):
+@pytest.mark.parametrize("panels", ["off", "on"], ids=["walk", "with-panel-faces"])
+def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min, panels):
     case, arc, truth = arc_20min
-    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, panels=panels)
     ws = WindowSettings(length_s=600.0, overlap_s=300.0)
-    results, eb, batch = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws)
+    results, eb, batch, last_sol = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws)
     assert len(results) == 3
     last = results[-1]
     # the last window holds all the information: its parameters are the batch's
     assert last.k == pytest.approx(batch.k, abs=0.05 * eb.sigma_k)
-    np.testing.assert_allclose(last.dipole.value[0], batch.m_knots[0], atol=0.05 * eb.dipole_Am2.sigma[0].max())
+    if panels == "off":
+        np.testing.assert_allclose(last.dipole.value[0], batch.m_knots[0], atol=0.05 * eb.dipole_Am2.sigma[0].max())
+    else:   # the faces ride in the arrival cost too: the last window's are the batch's within a fraction of
+        # a sigma (measured 0.10 median, 0.17 max: the faces' sunlit cosines make the Gaussian arrival cost
+        # an approximation, where k and the dipole meet the batch to 0.05 sigma)
+        sig_faces = np.asarray(eb.stats["panel_dipoles_Am2"]["sigma"])
+        assert np.all(np.abs(last_sol.d_faces - batch.d_faces) < 0.25 * sig_faces)
+        idx = np.searchsorted(eb.t_s, last.t_s - 1e-6)
+        assert np.all(np.abs(last.dipole.value - eb.dipole_Am2.value[idx]) < 0.25 * eb.dipole_Am2.sigma[idx])
     for r in results:
         core = wn._core(r)
         idx = np.searchsorted(eb.t_s, r.t_s[core] - 1e-6)
@@ -243,3 +253,23 @@ def test_the_environment_reaches_past_the_last_reading_to_the_next_shooting_node
     assert plan[-1].grid_stop_s - short.t_s[-1] < ENV_MARGIN_S
     b, r = arc.env_at(np.array([arc.t_s[-1] + INTERVAL_S]))
     assert np.all(np.isfinite(b)) and np.all(np.isfinite(r))
+
+
+def test_a_windowed_run_chooses_its_process_model_once_and_keeps_it(arc_20min, tmp_path):
+    """``panels = "auto"`` in a windowed run: one choice on the first window, recorded, and every window fits it."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, panels="auto")
+    seed = SeedSettings(population=120, generations=40)
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck")
+    choice = est.stats["panels_choice"]
+    assert choice["chosen"] in ("walk", "panels") and set(choice["log_likelihood"]) == {"walk", "panels"}
+    assert est.stats["panels"] == ("on" if choice["chosen"] == "panels" else "off")
+    assert est.success and est.stats["n_windows_accepted"] == 3
+    # the checkpoints carry the chosen model: resuming rebuilds the same shapes
+    normals = set()
+    for path in sorted((tmp_path / "ck").glob("window-*.npz")):
+        with np.load(path) as z:
+            normals.add(len(json.loads(bytes(z["meta"]).decode())["model"]["normals"]))
+    assert normals == {6 if choice["chosen"] == "panels" else 0}
