@@ -913,24 +913,42 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         stage_settings = rigid_settings(settings) if rigid_stage else settings
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
-        if prev is None:
-            xn = propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)
-            init = Initial(x_nodes=xn, k=k, c_knots=np.repeat(np.atleast_2d(c), len(model.bias_knots_s), axis=0),
-                           m_knots=np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0))
-        else:
-            init = initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+        xn = None if prev is not None else \
+            propagate_nodes(x_start, t_start_s, layout.node_t_s, arc, m, inertia, settings.max_step_s)
+
+        def start_of(model):
+            if prev is None:
+                return Initial(x_nodes=xn, k=k, c_knots=np.repeat(np.atleast_2d(c), len(model.bias_knots_s), axis=0),
+                               m_knots=np.repeat(np.atleast_2d(m), len(model.dipole_knots_s), axis=0))
+            return initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+
+        init = start_of(model)
         st = stage_settings if last else dataclasses.replace(stage_settings, max_iter=min(
             settings.stage_max_iter, settings.max_iter))
         sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
         chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+        limit = max(settings.chi2_accept, STAGE_CHI2)
+        fallback = None
+        if rigid_stage and chi2r > limit:
+            # the rigid model could not reach this span from the last (global-convergence draw 18, 0.65 deg/s:
+            # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin): the random
+            # walks' slack gets there before the start is given up
+            fallback = {"rigid_chi2_robust": chi2r, "rigid_status": sol.status, "rigid_solve_s": sol.solve_s}
+            model = make_model(settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, settings))
+            init = start_of(model)
+            st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
+            sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
+            chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+            rigid_stage = False
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
                        "chi2": sol.chi2, "chi2_robust": chi2r, "build_s": sol.build_s, "solve_s": sol.solve_s})
+        if fallback is not None:
+            stages[-1]["rigid_fallback"] = fallback
         if progress is not None:
             progress(stages[-1])
         prev = sol
         # an intermediate stage only has to show a right basin (a model switch or the stage's iteration
         # limit can leave it short of the noise level); the final fit is judged by chi2_accept
-        limit = max(settings.chi2_accept, STAGE_CHI2)
         if rigid_stage:
             stages[-1]["model"] = "rigid"
         if chi2r > limit and not last:

@@ -282,3 +282,30 @@ def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, dipole, expec
     settings, record = sm.choose_panels(arc, inertia, SmootherSettings(panels="auto"), sd)
     assert record["chosen"] == expected, record
     assert settings.panels == ("on" if expected == "panels" else "off")
+
+
+@pytest.mark.slow
+def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks(tmp_path):
+    """Global-convergence draw 18 (|ω| 0.65 deg/s, 1 h, model-consistent): its 480-s rigid stage stalls.
+
+    Before the fallback every seed candidate was abandoned there (robust chi2/n 20-880) and the arc
+    rejected; with it the stage is re-solved with the random walks and the arc ends at the truth.
+    """
+    from pathlib import Path
+
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+
+    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
+    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == 18][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    stages = [s for a in est.stats["attempts"] for s in a["stages"]]
+    assert any("rigid_fallback" in s for s in stages)
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
