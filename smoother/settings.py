@@ -42,11 +42,12 @@ class SmootherSettings:
     sigma_torque_Nm: float = _f(1e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
                                 "interval gets a constant torque of prior 1-sigma density / sqrt(interval) "
                                 "(same meaning and default as [ekf]); 0 switches it off", minimum=0.0)
-    panels: str = _f("off", "face dipoles: on adds a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) "
+    panels: str = _f("auto", "face dipoles: on adds a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) "
                      "(1 - eclipse), constant over the arc and estimated with the rest, and slows the dipole's "
                      "walk to the panels densities (the MAP of the [ekf] panels model); auto lets the filter bank's "
                      "innovation likelihood choose between that and the walk model over the arc (windowed runs: "
-                     "over the first window, for all); off: the walk model", choices=("off", "on", "auto"))
+                     "over the first window, for all; the default, see docs/design/smoother.md); off: the walk "
+                     "model", choices=("off", "on", "auto"))
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
         "outward normals of the faces whose solar-cell currents make a dipole (panels = on), body axes")

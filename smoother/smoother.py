@@ -141,7 +141,8 @@ def dipole_densities(settings: SmootherSettings) -> tuple[float, float]:
     """The dipole's walk density (A m²/√s) and integrated-walk density (A m²/s^1.5, 0: none) of the settings.
 
     Without the faces the walk alone (``sigma_dipole_Am2``); with them
-    (``panels = "on"``) the [ekf] panels model's slow walk plus a drifting rate.
+    (``panels = "on"``) the [ekf] panels model's slow walk plus a drifting rate; unresolved
+    ``"auto"`` counts as the walk (`choose_panels` resolves it).
     """
     if settings.panels == "on":
         return settings.panels_sigma_dipole_Am2, settings.panels_sigma_dipole_accel
@@ -747,14 +748,14 @@ def stage_dipole(dipole: str, span_s: float, settings: SmootherSettings) -> str:
 
 
 def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str) -> Model:
-    """Knots of the dipole and bias models over [t0, t1]."""
+    """Knots of the dipole and bias models over [t0, t1], and the faces when ``panels = "on"``."""
     dk = knot_times(t0_s, t1_s, settings.dipole_knot_s) if dipole == "linear" else np.array([t0_s])
     long_enough = (t1_s - t0_s) >= 2 * settings.bias_knot_s
     bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
     normals = ()
-    if settings.panels == "auto":
-        raise ValueError("panels = auto must be resolved (choose_panels) before a model is made")
+    # panels = "auto" is resolved by find_solution / smooth_windows (choose_panels); a model made
+    # directly from unresolved settings is the walk model, as `dipole_densities` says
     if settings.panels == "on":
         nrm = np.asarray(settings.panel_normals_body, dtype=float).reshape(-1, 3)
         lengths = np.linalg.norm(nrm, axis=1)
