@@ -136,22 +136,44 @@ def reading(q, b_gcrf_nT, axis_onehot, k, bias_body_nT):
     return k * sum(sel[i] * (b_body[i] + bias[i]) for i in range(3))
 
 
+def unit_normals(normals) -> np.ndarray:
+    """Face normals (F, 3) scaled to unit length; ValueError when there are none or one is zero."""
+    nrm = np.asarray(normals, dtype=float).reshape(-1, 3)
+    lengths = np.linalg.norm(nrm, axis=1, keepdims=True)
+    if len(nrm) == 0 or np.any(lengths == 0):
+        raise ValueError(f"expected non-zero panel normals, got {normals!r}")
+    return nrm / lengths
+
+
+def panel_cosines(q, sun_gcrf, lit, normals) -> list:
+    """Illuminated cosine of each face, ``max(0, n_f · A(q) s) lit`` (F entries), numpy or CasADi.
+
+    ``normals`` (F, 3) numeric unit normals, body axes; CasADi's ``max`` has the
+    subgradient 0/1 at the terminator.
+    """
+    s_body = att.split(att.rotate(q, sun_gcrf), 3)
+    symbolic = att.is_symbolic(s_body[0])
+    out = []
+    for nf in normals:
+        c = sum(float(nf[i]) * s_body[i] for i in range(3))
+        out.append((ca.fmax(c, 0.0) if symbolic else np.maximum(c, 0.0)) * lit)
+    return out
+
+
 def panel_dipole(q, sun_gcrf, lit, panels, normals):
     """Dipole (A m^2, body) of the sunlit faces: ``Σ_f d_f max(0, n_f · A(q) s) lit``.
 
     ``panels`` the face dipoles stacked (..., 3F), ``normals`` (F, 3) numeric unit
-    normals, body axes; numpy (batch on the last axis) or CasADi (``max`` has the
-    subgradient 0/1 at the terminator).
+    normals, body axes; numpy (batch on the last axis) or CasADi (`panel_cosines`).
     """
-    s_body = att.split(att.rotate(q, sun_gcrf), 3)
-    symbolic = att.is_symbolic(s_body[0])
+    if len(normals) == 0:
+        raise ValueError("expected at least one face normal")
+    cosines = panel_cosines(q, sun_gcrf, lit, normals)
     pan = att.split(panels, 3 * len(normals))
-    out = [0.0 * s_body[0]] * 3
-    for f, nf in enumerate(normals):
-        c = sum(float(nf[i]) * s_body[i] for i in range(3))
-        c = (ca.fmax(c, 0.0) if symbolic else np.maximum(c, 0.0)) * lit
+    out = [pan[i] * cosines[0] for i in range(3)]
+    for f, c in enumerate(cosines[1:], start=1):
         out = [out[i] + pan[3 * f + i] * c for i in range(3)]
-    return att.join(out) if symbolic else np.stack(out, axis=-1)
+    return att.join(out) if att.is_symbolic(cosines[0]) else np.stack(out, axis=-1)
 
 
 def energy_J(x, inertia: Inertia):

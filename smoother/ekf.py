@@ -374,24 +374,25 @@ def filter_model(settings: EkfSettings, kind: str = "walk") -> FilterModel:
         return replace(filter_model(settings, "walk"), name="quiet", sigma_torque_Nm=f * settings.sigma_torque_Nm,
                        sigma_dipole_Am2=f * settings.sigma_dipole_Am2, sigma_bias_nT=f * settings.sigma_bias_nT)
     if kind == "panels":
-        normals = np.asarray(settings.panel_normals_body, dtype=float).reshape(-1, 3)
-        norms = np.linalg.norm(normals, axis=1, keepdims=True)
-        if len(normals) == 0 or np.any(norms == 0):
-            raise ValueError(f"expected non-zero panel normals, got {settings.panel_normals_body!r}")
+        normals = dyn.unit_normals(settings.panel_normals_body)
         return FilterModel("panels", Layout(dipole_rate=settings.panels_sigma_dipole_accel > 0,
                                             n_faces=len(normals), field_error=field_on),
-                           normals / norms, settings.sigma_torque_Nm, settings.panels_sigma_dipole_Am2,
+                           normals, settings.sigma_torque_Nm, settings.panels_sigma_dipole_Am2,
                            settings.panels_sigma_dipole_accel, settings.sigma_bias_nT, settings.sigma_panel_walk_Am2,
                            settings.sigma_panel_Am2, settings.panels_sigma_dipole_rate0, field_sd,
                            settings.field_error_correlation_s)
     raise ValueError(f"expected a filter kind 'walk', 'quiet' or 'panels', got {kind!r}")
 
 
-def _models(settings: EkfSettings) -> list[FilterModel]:
-    """The models to run: the first also runs the start bank."""
-    if settings.dipole_model == "auto":
-        return [filter_model(settings, kind) for kind in ("walk", "quiet", "panels")]
-    return [filter_model(settings, settings.dipole_model)]
+#: The process models ``dipole_model = "auto"`` compares.
+AUTO_MODELS = ("walk", "quiet", "panels")
+
+
+def _models(settings: EkfSettings, kinds: tuple[str, ...] | None = None) -> list[FilterModel]:
+    """The models to run (``kinds``, else the settings'): the first also runs the start bank."""
+    if kinds is None:
+        kinds = AUTO_MODELS if settings.dipole_model == "auto" else (settings.dipole_model,)
+    return [filter_model(settings, kind) for kind in kinds]
 
 
 # --------------------------------------------------------------------------- environment on the step grid
@@ -906,7 +907,8 @@ def _burn_in_stop(arc: Arc, burn_in_s: float) -> int:
 
 
 def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None, rts: bool = False,
-            progress=None, calibration: ScaleCalibration | None = None) -> Estimate:
+            progress=None, calibration: ScaleCalibration | None = None,
+            models: tuple[str, ...] | None = None) -> Estimate:
     """Estimate the attitude over an arc with the multiplicative EKF (and, with ``rts``, the RTS smoother).
 
     ``k`` the scale (sensor units per nT), a float or a `ScaleCalibration`
@@ -923,8 +925,8 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
     have had time to show it.  With
     ``"off"`` a seeded run is the seed alone and a blind one starts at the identity
     with zero rate (the published filter's gamble).  Models: with ``dipole_model =
-    "auto"`` the walk, quiet and panel filters all run over the whole arc from the
-    chosen start and the likeliest is returned.  Both choices use the data they are
+    "auto"`` the walk, quiet and panel filters (or the ``models`` named) all run over
+    the whole arc from the chosen start and the likeliest is returned.  Both choices use the data they are
     scored on (as the seed does), so the returned filter is causal given its start
     and its model, not in the choice of them.
 
@@ -948,7 +950,7 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
     if calibration is None and (seed is None or settings.start_bank == "auto"):
         calibration = calibrate_scale(arc, sigma_meas)
     grid = step_grid(arc, settings.max_step_s)
-    models = _models(settings)
+    models = _models(settings, models)
 
     # -- the start
     hyps: list[Hypothesis] = []

@@ -757,14 +757,13 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     # panels = "auto" is resolved by find_solution / smooth_windows (choose_panels); a model made
     # directly from unresolved settings is the walk model, as `dipole_densities` says
     if settings.panels == "on":
-        nrm = np.asarray(settings.panel_normals_body, dtype=float).reshape(-1, 3)
-        lengths = np.linalg.norm(nrm, axis=1)
-        if len(nrm) == 0 or np.any(lengths == 0):
+        try:
+            nrm = dyn.unit_normals(settings.panel_normals_body)
+        except ValueError as e:
             from .errors import SettingsError
 
-            raise SettingsError(None, f"[smoother] panel_normals_body needs non-zero normals, got "
-                                f"{settings.panel_normals_body!r}")
-        normals = tuple(tuple(float(v) for v in row) for row in nrm / lengths[:, None])
+            raise SettingsError(None, f"[smoother] panel_normals_body: {e}") from None
+        normals = tuple(tuple(float(v) for v in row) for row in nrm)
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0,
                  normals=normals)
 
@@ -982,8 +981,7 @@ def _dipole_with_faces(sol: Solution, cov: np.ndarray, arc: Arc, t_s: np.ndarray
     normals = np.asarray(model.normals, dtype=float)
     _, r = arc.env_at(t_s)
     sun, lit = sun_and_light(arc.epoch0, t_s, r)
-    s_body = np.asarray(att.rotate(q, sun))
-    cosines = np.maximum(s_body @ normals.T, 0.0) * lit[:, None]                 # (R, F)
+    cosines = np.stack(dyn.panel_cosines(q, sun, lit, normals), axis=-1)       # (R, F)
     value = np.einsum("rf,fa->ra", cosines, sol.d_faces)
     W = None
     if model.dipole != "none":
@@ -1059,17 +1057,19 @@ class Found:
 
 
 def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float,
-                  progress=None) -> Found:
+                  progress=None, seed_result=None) -> Found:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
 
     A solve is accepted only when its robust chi-square per reading is below
     ``chi2_accept`` (IPOPT can report success at a wrong minimum); otherwise
     the next polished seed candidate is tried, up to ``max_reseeds`` times.
+    ``seed_result``: the DE search of this arc with ``seed_settings`` when the
+    caller already ran it.
     """
     from . import seed as seedmod
 
     dipole = choose_model(settings, arc.duration_s)
-    sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+    sd = seed_result if seed_result is not None else seedmod.search(arc, inertia, seed_settings, progress=progress)
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
     panels_choice = None
@@ -1168,8 +1168,9 @@ def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd
     where a chi-square of the smoother's fit would favour the more flexible
     one; the smoother then computes the MAP estimate of the chosen model.  The
     walk and panels filters run with the smoother's densities (and the same
-    reading sigma), each from the likeliest of the DE seed and the filter's
-    blind roll hypotheses (a seed in a wrong basin made both filters diverge).
+    reading sigma) from one start, the likeliest of the DE seed and the
+    filter's blind roll hypotheses (a seed in a wrong basin made both filters
+    diverge), as the filter's own model bank compares them.
     """
     from . import ekf
     from .settings import EkfSettings
@@ -1181,10 +1182,8 @@ def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd
                      panels_sigma_dipole_accel=settings.panels_sigma_dipole_accel)
     t0 = time.perf_counter()
     scale = ekf.calibrate_scale(arc)[0]      # as `smoother run --method ekf`: its offsets start the blind rolls
-    ll = {}
-    for kind in ("walk", "panels"):
-        est = ekf.run_ekf(arc, inertia, dataclasses.replace(es, dipole_model=kind), scale, seed=sd)
-        ll[kind] = float(est.stats["log_likelihood"])
+    est = ekf.run_ekf(arc, inertia, es, scale, seed=sd, models=("walk", "panels"))
+    ll = {kind: float(v) for kind, v in est.stats["model_log_likelihood"].items()}
     use = ll["panels"] > ll["walk"]
     record = {"chosen": "panels" if use else "walk", "log_likelihood": ll, "wall_s": time.perf_counter() - t0}
     return dataclasses.replace(settings, panels="on" if use else "off"), record

@@ -243,11 +243,12 @@ def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool,
                                       "iterations": sol.iterations, "solve_s": sol.solve_s})
 
 
-def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, progress) -> tuple:
+def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, progress,
+                  seed_result=None) -> tuple:
     """A window with no usable predecessor: DE seed and continuation, then re-solved on the window grid."""
     # the windows keep one model (the case's) so that arrival costs and seams compare like with like
     found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
-                             sigma, progress=progress)
+                             sigma, progress=progress, seed_result=seed_result)
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
     init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
@@ -277,16 +278,20 @@ def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float
 
 
 def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float | None, inertia, settings,
-                 seed_settings, sigma: float, progress=None, extend_s: float = 600.0
+                 seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None
                  ) -> tuple[sm.Solution, WindowResult]:
-    """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch."""
+    """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch.
+
+    ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it).
+    """
     t0 = time.perf_counter()
     sub = arc.slice(w.start_s, w.stop_s)
     record = {"segment": w.segment, "window": w.index, "start_s": w.start_s, "stop_s": w.stop_s,
               "n_readings": sub.n, "events": []}
     dipole = sm.choose_model(settings, w.stop_s - w.start_s)
     if prev is None:
-        sol, chi2r, accepted, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress)
+        sol, chi2r, accepted, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress,
+                                                   seed_result=seed_result)
         record.update(start="DE seed", **info)
     else:
         prior, _ = sm.arrival_prior(prev, w.start_s)
@@ -384,14 +389,16 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)
-    panels_choice = None
+    panels_choice = first_seed = None
     if settings.panels == "auto" and windows:
         # one process model for every window (arrival costs and seams compare like with like), chosen on
-        # the first window's readings; deterministic, so a resumed run chooses the same
+        # the first window's readings; deterministic, so a resumed run chooses the same; the first window's
+        # fresh start reuses the DE search
         from .seed import search
 
         first = arc.slice(windows[0].start_s, windows[0].stop_s)
-        settings, panels_choice = sm.choose_panels(first, inertia, settings, search(first, inertia, seed_settings))
+        first_seed = search(first, inertia, seed_settings)
+        settings, panels_choice = sm.choose_panels(first, inertia, settings, first_seed)
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
     done: list[WindowResult] = []
     if folder is not None:
@@ -435,7 +442,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         pred = prev_sol if (not w.first and last is not None and last.accepted) else None
         prev_chi2 = last.record["chi2_robust"] if pred is not None else None
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
-                              extend_s=ws.extend_s)
+                              extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None)
         if w.first and w.segment > 0:
             r.record["events"].insert(0, {"t_s": w.start_s, "kind": "new segment",
                                           "detail": f"telemetry gap longer than {ws.max_gap_s:g} s before "
