@@ -262,18 +262,17 @@ def test_the_panels_model_follows_a_sunlit_face_dipole(tmp_path):
     assert np.shape(faces["value"]) == (6, 3) and np.all(np.asarray(faces["sigma"]) > 0)
 
 
-@pytest.mark.parametrize("dipole, expected", [
-    ("panel_Am2 = 0.02", "panels"),
-    ("variation_fraction = 1.0\nvariation_period_s = 300.0", "walk"),
+@pytest.mark.parametrize("line, dipole, expected", [
+    ("panel_Am2 = 0.0", "panel_Am2 = 0.02", "panels"),
+    ("variation_fraction = 0.0", "variation_fraction = 1.0\nvariation_period_s = 300.0", "walk"),
 ], ids=["face-dipoles", "fast-varying-dipole"])
-def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, dipole, expected):
+def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, line, dipole, expected):
     """``panels = "auto"``: the faces where the dipole follows the Sun on the faces, the walk where it varies fast."""
     from smoother.seed import search
 
     spec = SPEC.format(duration=1801.0)
-    spec = spec.replace("variation_fraction = 0.0", "variation_fraction = 0.0" if "variation" not in dipole else "")
-    spec = spec.replace("panel_Am2 = 0.0", dipole if "panel" in dipole else "panel_Am2 = 0.0\n" + dipole)
-    (tmp_path / "spec.toml").write_text(spec)
+    assert line in spec
+    (tmp_path / "spec.toml").write_text(spec.replace(line, dipole))
     simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
     case = load_case(tmp_path / "case" / "case.toml")
     arc = build_arc(case)
