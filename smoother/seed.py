@@ -6,7 +6,7 @@ residual dipole (3, A·m²).  The scale ``k`` and the offsets ``c = k·ΔB`` ent
 the readings linearly, ``y_i = k·b_i + c[axis_i]`` with ``b_i = (A(q_i) B_i)[axis_i]``,
 so for every candidate they are solved in closed form by linear least squares
 (with ``k ≥ 0``) and the search stays nine-dimensional.  The whole population
-is propagated at once with the vectorised RK4 of `smoother.dynamics`.
+is propagated at once: `smoother.dynamics.rk4_step` as one CasADi function mapped over the batch.
 
 The published batch method (`de_batch`) is here too: DE over
 ``ξ = [Λ(t0), ω(t0), k, ΔB]`` on the whole arc with the published cost
@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 from scipy.optimize import differential_evolution
 
@@ -56,6 +57,37 @@ def step_grid(arc: Arc, step_s: float) -> Propagation:
     return Propagation(t_s=grid, left=left, frac=frac, b_gcrf_nT=b, r_gcrf_km=r)
 
 
+#: Mapped RK4 steppers by (inertia, batch size), least recently used dropped first.
+_STEPPERS: dict = {}
+_MAX_STEPPERS = 32
+
+
+def _stepper(inertia: dyn.Inertia, n: int) -> ca.Function:
+    """One RK4 step of the model (`dynamics.rk4_step`, quaternion renormalised) for a batch of n states.
+
+    A CasADi function mapped over the batch: x (7, n), m (3, n), tau (3, n);
+    dt and the field and position at both ends shared.  Measured on the DE
+    search of a 120-s sub-arc (240 candidates, 2-s steps): ~10x faster than
+    the same `rk4_step` on numpy arrays, whose cost is per-operation overhead.
+    """
+    key = (tuple(np.ravel(inertia.J)), int(n))
+    f = _STEPPERS.pop(key, None)
+    if f is None:
+        x = ca.SX.sym("x", 7)
+        m = ca.SX.sym("m", 3)
+        tau = ca.SX.sym("tau", 3)
+        dt = ca.SX.sym("dt")
+        b0, b1, r0, r1 = (ca.SX.sym(name, 3) for name in ("b0", "b1", "r0", "r1"))
+        xn = dyn.rk4_step(x, dt, m, b0, b1, r0, r1, tau, inertia)
+        xn = ca.vertcat(xn[:4] / ca.norm_2(xn[:4]), xn[4:])
+        one = ca.Function("seed_step", [x, m, tau, dt, b0, b1, r0, r1], [xn])
+        f = one.map("seed_step_batch", "serial", int(n), [3, 4, 5, 6, 7], []) if n > 1 else one
+        while len(_STEPPERS) >= _MAX_STEPPERS:
+            _STEPPERS.pop(next(iter(_STEPPERS)))
+    _STEPPERS[key] = f
+    return f
+
+
 def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia: dyn.Inertia,
               tau_body_Nm: np.ndarray | None = None) -> np.ndarray:
     """States at every grid boundary for a batch of initial states.
@@ -63,16 +95,21 @@ def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia
     x0 (P, 7), m (P, 3) -> (S+1, P, 7); quaternions renormalised each step.
     """
     x = np.array(x0, dtype=float)
-    tau = np.zeros_like(m_body_Am2) if tau_body_Nm is None else tau_body_Nm
-    out = np.empty((len(prop.t_s),) + x.shape)
+    batch = x.shape[:-1]
+    x = x.reshape(-1, 7)
+    n = len(x)
+    m = np.broadcast_to(np.asarray(m_body_Am2, dtype=float), batch + (3,)).reshape(n, 3).T
+    tau = np.zeros((3, n)) if tau_body_Nm is None else \
+        np.broadcast_to(np.asarray(tau_body_Nm, dtype=float), batch + (3,)).reshape(n, 3).T
+    step = _stepper(inertia, n)
+    out = np.empty((len(prop.t_s), n, 7))
     out[0] = x
+    xc = x.T
+    b, r = prop.b_gcrf_nT, prop.r_gcrf_km
     for s in range(len(prop.t_s) - 1):
-        dt = prop.t_s[s + 1] - prop.t_s[s]
-        x = dyn.rk4_step(x, dt, m_body_Am2, prop.b_gcrf_nT[s], prop.b_gcrf_nT[s + 1],
-                         prop.r_gcrf_km[s], prop.r_gcrf_km[s + 1], tau, inertia)
-        x[..., :4] /= np.linalg.norm(x[..., :4], axis=-1, keepdims=True)
-        out[s + 1] = x
-    return out
+        xc = step(xc, m, tau, prop.t_s[s + 1] - prop.t_s[s], b[s], b[s + 1], r[s], r[s + 1])
+        out[s + 1] = np.asarray(xc).T
+    return out.reshape((len(prop.t_s),) + batch + (7,))
 
 
 def quaternions_at_readings(states: np.ndarray, prop: Propagation) -> np.ndarray:

@@ -308,3 +308,25 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
     assert any("rigid_fallback" in s for s in stages)
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
+
+
+def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
+    """`seed.propagate` (a mapped CasADi RK4 step) equals `dynamics.rk4_step` on numpy, renormalised each step."""
+    from smoother import seed as sd
+
+    case, arc, truth = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    prop = sd.step_grid(arc.slice(arc.t_s[0], arc.t_s[0] + 60.0), 2.0)
+    rng = np.random.default_rng(3)
+    x0 = np.concatenate([att.from_rotvec(rng.normal(size=(5, 3))), np.radians(rng.normal(size=(5, 3)))], axis=1)
+    m = 0.05 * rng.normal(size=(5, 3))
+    tau = 1e-7 * rng.normal(size=(5, 3))
+    got = sd.propagate(x0, prop, m, inertia, tau)
+    x = x0.copy()
+    for s in range(len(prop.t_s) - 1):
+        x = dyn.rk4_step(x, prop.t_s[s + 1] - prop.t_s[s], m, prop.b_gcrf_nT[s], prop.b_gcrf_nT[s + 1],
+                         prop.r_gcrf_km[s], prop.r_gcrf_km[s + 1], tau, inertia)
+        x[:, :4] /= np.linalg.norm(x[:, :4], axis=1, keepdims=True)
+        assert np.allclose(got[s + 1], x, rtol=0, atol=1e-12)
+    # one state alone (the re-seeds' path) gives the same as inside a batch
+    assert np.allclose(sd.propagate(x0[2:3], prop, m[2:3], inertia, tau[2:3])[:, 0], got[:, 2], rtol=0, atol=1e-13)
