@@ -63,12 +63,26 @@ def _progress_printer(stream=sys.stderr):
 
 
 def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, resume: bool = False):
-    """Run one method on an arc; returns its `Estimate`.
+    """Run one method on an arc; returns its `Estimate`, with its observability in ``stats``.
 
     An arc longer than one window (plus its overlap) goes to the sliding-window
     smoother, which checkpoints every window under ``checkpoint_dir`` (when
-    given) and with ``resume`` continues from them.
+    given) and with ``resume`` continues from them.  Every method's result is
+    assessed by `observability.assess` (``stats["observability"]``; a weakly
+    observable arc adds its sentence to ``stats["warnings"]``).
     """
+    from .observability import assess
+
+    est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
+    if len(est.t_s):
+        obs = assess(est, arc)
+        est.stats["observability"] = obs
+        if obs["warning"]:
+            est.stats.setdefault("warnings", []).append(obs["warning"])
+    return est
+
+
+def _estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, resume: bool = False):
     from .dynamics import Inertia
 
     inertia = Inertia(case.inertia_kg_m2)
@@ -123,6 +137,9 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
               file=sys.stderr, flush=True)
     est = estimate(case, arc, method, progress=progress, checkpoint_dir=out / "checkpoints", resume=resume)
     est.stats["total_wall_s"] = time.perf_counter() - t0
+    if not quiet:
+        for w in est.stats.get("warnings") or []:
+            print(f"smoother: warning: {case.path}: {w}", file=sys.stderr, flush=True)
     extra = {"case": case.name}
     write_params_json(out / "params.json", est, extra)
     if not est.success:

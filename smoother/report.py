@@ -353,6 +353,8 @@ def _analyse(ctx: _Context, r: MethodResult) -> None:
         "sigma_meas": _float(p.get("sigma_meas")),
         "wall_s": _float(stats.get("total_wall_s", stats.get("wall_s"))),
         "events": list(stats.get("events") or []),
+        "warnings": list(stats.get("warnings") or []),
+        "observability": (stats.get("observability") or {}).get("verdict"),
     }
     for key in ("bias_nT", "dipole_Am2"):
         v = p.get(key)
@@ -1032,6 +1034,8 @@ def _html(ctx: _Context, comp: dict) -> str:
              + "".join(rows) + "</tbody></table>")
     notes = []
     for r in ctx.results:
+        for w in r.summary.get("warnings") or []:
+            notes.append(f"<li><b>{e(r.method)}</b>: <span class='err'>warning: {e(str(w))}</span></li>")
         for ev in r.summary.get("events") or []:
             notes.append(f"<li><b>{e(r.method)}</b>: {e(str(ev))}</li>")
         for n in (r.summary.get("count_fit") or {}).get("notes") or []:

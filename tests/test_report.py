@@ -97,7 +97,8 @@ k = {K}
                           {"length_s": 150.0, "iterations": 20, "chi2": 3.0},
                           {"length_s": 300.0, "iterations": 15, "chi2": 1.5},
                           {"length_s": 600.0, "iterations": 9, "chi2": 1.05}]}],
-                      "events": ["an event worth a note"]}
+                      "events": ["an event worth a note"], "warnings": ["a weakly observable arc"],
+                      "observability": {"verdict": "weakly determined"}}
     est_s = _estimate("smoother", t_s, q_true, np.full(N, 0.3), np.full(N, 0.5), stats=smoother_stats)
     # a filter: 20 deg error at the start, converging in ~100 s
     err_f = 0.4 + 20.0 * np.exp(-t_s / 30.0)
@@ -148,6 +149,7 @@ def test_make_report_from_files(fake_case, monkeypatch):
     assert set(s["count_fit"]) >= {"correlation", "offset_deg", "sigma_offset_deg"}
     assert r["success"] is False and "diverged" in r["error"] and r["source"] == "missing"
     assert "diverged" in text and "an event worth a note" in text
+    assert "warning: a weakly observable arc" in text and s["observability"] == "weakly determined"
 
 
 def test_make_report_survives_no_results(tmp_path, fake_case, monkeypatch):

@@ -330,3 +330,34 @@ def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
         assert np.allclose(got[s + 1], x, rtol=0, atol=1e-12)
     # one state alone (the re-seeds' path) gives the same as inside a batch
     assert np.allclose(sd.propagate(x0[2:3], prop, m[2:3], inertia, tau[2:3])[:, 0], got[:, 2], rtol=0, atol=1e-13)
+
+
+def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
+    """200 s: the rotation about the field is barely determined (a 1-deg bound at 300 s in a quick study), and
+    the tool says so; over 580 s it is pinned (0.04 deg at 600 s in the study) and no warning is given."""
+    from smoother.observability import assess
+
+    SHORT_SPAN = 200.0
+
+    case, arc, truth = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    settings = SmootherSettings(robust="l2", dipole="constant", bias="constant", panels="off")
+    out = {}
+    for span in (SHORT_SPAN, 580.0):      # whole intervals of 20 s: every node is a truth row
+        sub = arc.slice(arc.t_s[0], arc.t_s[0] + span)
+        layout = sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s)
+        model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
+        sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
+                       layout=layout)
+        assert sol.success, sol.status
+        out[span] = (sm.to_estimate(sol, sub, 1.0, "smoother", {}), sub)
+    short, sub = out[SHORT_SPAN]
+    obs = assess(short, sub)
+    assert obs["verdict"] == "weakly determined" and obs["warning"], obs
+    assert obs["weak_axis_sigma_deg"]["median"] > 1.0
+    assert obs["weak_axis_to_field_deg"] < 30.0          # the weak axis is the body field direction
+    assert short.stats["k_offset_correlation_max"] > 0.99 and "correlated" in obs["warning"]   # 0.997 measured
+    long_, sub = out[580.0]
+    obs = assess(long_, sub)
+    assert obs["verdict"] == "well determined" and obs["warning"] is None, obs
+    assert obs["weak_axis_sigma_deg"]["median"] < 0.5
