@@ -904,12 +904,16 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
     x_start = start.x_nodes[0]
     k, c, m = start.k, start.c_knots[0], start.m_knots[0]
     prev: Solution | None = None
+    white = False            # the last stage was rigid and its residuals white noise
     for i, L in enumerate(lengths):
         sub = arc.slice(t_start_s, t_start_s + L)
         last = i == len(lengths) - 1
         # early stages fit the rigid model: on a short span the random walks buy little fit but let a slow
-        # rotator's attitude slide about the field direction into a wrong basin (global-convergence draw 21)
-        rigid_stage = not last and L <= settings.rigid_stage_s
+        # rotator's attitude slide about the field direction into a wrong basin (global-convergence draw 21);
+        # past rigid_stage_s it goes on while its fit stays white (the data need no random walks yet), so a
+        # rigid arc never pays for the walks' solves and the rigid refit
+        early = not last and L <= settings.rigid_stage_s
+        rigid_stage = early or (white and settings.rigid_check)
         stage_settings = rigid_settings(settings) if rigid_stage else settings
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
@@ -929,19 +933,23 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
         limit = max(settings.chi2_accept, STAGE_CHI2)
         fallback = None
-        if rigid_stage and chi2r > limit:
+        n_read = int(np.sum(sol.layout.reading >= 0))
+        if rigid_stage and (chi2r > limit or (not early and not (sol.success and chi2r <= white_limit(n_read)))):
             # the rigid model could not reach this span from the last (global-convergence draw 18, 0.65 deg/s:
-            # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin): the random
-            # walks' slack gets there before the start is given up
+            # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin), or past
+            # rigid_stage_s its fit is no longer white: the random walks take over from the last stage
             fallback = {"rigid_chi2_robust": chi2r, "rigid_status": sol.status, "rigid_solve_s": sol.solve_s}
             model = make_model(settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, settings))
             init = start_of(model)
-            st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
+            st = settings if last else dataclasses.replace(settings, max_iter=min(settings.stage_max_iter,
+                                                                                  settings.max_iter))
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
             chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
             rigid_stage = False
+        white = rigid_stage and sol.success and chi2r <= white_limit(n_read)
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
-                       "chi2": sol.chi2, "chi2_robust": chi2r, "build_s": sol.build_s, "solve_s": sol.solve_s})
+                       "chi2": sol.chi2, "chi2_robust": chi2r, "n_readings": n_read, "build_s": sol.build_s,
+                       "solve_s": sol.solve_s})
         if fallback is not None:
             stages[-1]["rigid_fallback"] = fallback
         if progress is not None:
@@ -1063,8 +1071,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                   progress=None, seed_result=None) -> Found:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
 
-    A solve is accepted only when its robust chi-square per reading is below
-    ``chi2_accept`` (IPOPT can report success at a wrong minimum); otherwise
+    A solve is accepted only when IPOPT converged and its robust chi-square per
+    reading is below ``chi2_accept`` (IPOPT can report success at a wrong
+    minimum, and stop at its iteration limit in one at the noise level:
+    global-convergence draw 40, 141 deg off at chi2/n 1.44); otherwise
     the next polished seed candidate is tried, up to ``max_reseeds`` times.
     ``seed_result``: the DE search of this arc with ``seed_settings`` when the
     caller already ran it.
@@ -1083,6 +1093,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"{panels_choice['log_likelihood']['panels']:.1f}, walk "
                       f"{panels_choice['log_likelihood']['walk']:.1f})")
     best = None
+    best_stages: list = []
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
         cand = None
@@ -1117,23 +1128,36 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
                          "status": sol.status, "stages": stages, "whole_arc": whole})
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
-        rank = (not whole, chi2r)
+        rank = (not whole, not sol.success, chi2r)
         if best is None or rank < best[2]:
             best = (sol, chi2r, rank)
+            best_stages = stages
         if not whole:
             events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
                           f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
             continue
-        if chi2r <= settings.chi2_accept:
+        if chi2r <= settings.chi2_accept and sol.success:
             break
-        events.append(f"solve from seed candidate {attempt} not accepted: robust chi2/n = {chi2r:.3g} > "
-                      f"{settings.chi2_accept:g} ({sol.status}); re-seeding from the next candidate")
+        why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
+            settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
+        events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
     sol, chi2r, rank = best
-    accepted = chi2r <= settings.chi2_accept and not rank[0]
+    accepted = chi2r <= settings.chi2_accept and not rank[0] and sol.success
     choice = None
-    if accepted and settings.rigid_check:
+    refuted = _rigid_refuted(best_stages) if accepted else None
+    if accepted and settings.rigid_check and refuted is not None:
+        # the rigid model already failed to fit a first part of the arc to the noise: the whole arc, which
+        # holds those readings, will not fit it either (the flare case: 3.72 on 960 s, 6.66 on the whole)
+        choice = {"chosen": "flexible", "flexible_chi2_robust": chi2r, "rigid_refuted_by_stage": refuted}
+        events.append(f"rigid model not tried on the whole arc: its fit of the first {refuted['length_s']:.0f} s "
+                      f"was not white noise (robust chi2/n {refuted['chi2_robust']:.3g} > "
+                      f"{refuted['limit']:.3g})")
+    elif accepted and settings.rigid_check:
         sol, chi2r, choice = _rigid_check(sol, chi2r, arc, inertia, settings, sigma)
-        if choice["chosen"] == "rigid":
+        if choice["chosen"] == "rigid" and "rigid_status" not in choice:
+            events.append(f"rigid model throughout: the continuation's fit stayed white noise (robust chi2/n "
+                          f"{chi2r:.3g}, limit {choice['limit']:.3g}); the random walks were not needed")
+        elif choice["chosen"] == "rigid":
             events.append(f"rigid model kept: robust chi2/n {choice['rigid_chi2_robust']:.3g} is white noise "
                           f"(limit {choice['limit']:.3g}); the random-walk model gave "
                           f"{choice['flexible_chi2_robust']:.3g}")
@@ -1198,6 +1222,27 @@ def rigid_settings(settings: SmootherSettings) -> SmootherSettings:
                                dipole_knot_s=settings.rigid_dipole_knot_s)
 
 
+def _rigid_refuted(stages: list[dict]) -> dict | None:
+    """The last rigid continuation stage when it converged to a fit that was not white noise, else None.
+
+    None too when the final stage itself is rigid: the continuation stayed with the rigid model (an
+    early stage can be short of white and a later one white again: global-convergence draw 33).
+    """
+    rigid = [st for st in stages if st.get("model") == "rigid"]
+    if not rigid or rigid[-1] is stages[-1]:
+        return None
+    st = rigid[-1]
+    n = st.get("n_readings")
+    if n and st["status"] == "Solve_Succeeded" and st["chi2_robust"] > white_limit(n):
+        return {"length_s": st["length_s"], "chi2_robust": st["chi2_robust"], "limit": white_limit(n)}
+    return None
+
+
+def white_limit(n: int) -> float:
+    """Largest robust chi2/n of n readings that still passes for white noise: 1 + 4 sqrt(2/n)."""
+    return 1.0 + 4.0 * np.sqrt(2.0 / max(n, 1))
+
+
 def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
                  sigma: float) -> tuple[Solution, float, dict]:
     """Refit with the rigid model from ``sol``; keep it when its residuals are white noise.
@@ -1209,17 +1254,16 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     test of the simpler model, not a contest of chi-squares, which the
     flexible model always wins.
     """
-    n = int(np.sum(sol.layout.reading >= 0))
-    limit = 1.0 + 4.0 * np.sqrt(2.0 / max(n, 1))
+    limit = white_limit(int(np.sum(sol.layout.reading >= 0)))
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
     rs = rigid_settings(settings)
+    t0, t1 = float(sol.layout.node_t_s[0]), float(arc.t_s[-1])
     flexible = sol.model.torque or len(sol.model.bias_knots_s) > 1 or \
-        (sol.model.dipole == "linear" and settings.dipole_knot_s < rs.dipole_knot_s)
-    if not flexible:
+        (sol.model.dipole == "linear" and len(sol.model.dipole_knots_s) > len(knot_times(t0, t1, rs.dipole_knot_s)))
+    if not flexible:         # already the rigid model (a continuation that stayed white to the end)
         out["chosen"] = "rigid"
         out["rigid_chi2_robust"] = chi2r
         return sol, chi2r, out
-    t0, t1 = float(sol.layout.node_t_s[0]), float(arc.t_s[-1])
     dipole = sol.model.dipole
     if dipole == "linear" and (t1 - t0) < 2 * rs.dipole_knot_s:
         dipole = "constant"

@@ -159,6 +159,28 @@ def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
     assert np.all(np.abs(est.bias_nT.value[0] - [-12463.0, -9492.0, -10948.0]) < 4 * est.bias_nT.sigma[0] + 1.0)
     assert est.stats["chi2_per_reading"] == pytest.approx(1.0, abs=0.2)
     assert est.stats["model_choice"]["chosen"] == "rigid"        # nothing here for the random walks to explain
+    # the continuation's rigid fit stayed white to the end: no random-walk solve, no rigid refit
+    stages = est.stats["attempts"][-1]["stages"]
+    assert stages[-1].get("model") == "rigid", stages
+    assert "rigid_status" not in est.stats["model_choice"]
+
+
+def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
+    """Only a converged rigid stage above its white-noise limit 1 + 4 sqrt(2/n) refutes the rigid model."""
+    def stage(L, n, chi2, model="rigid", status="Solve_Succeeded"):
+        return {"length_s": L, "n_readings": n, "chi2_robust": chi2, "model": model, "status": status}
+
+    assert sm.white_limit(960) == pytest.approx(1.0 + 4.0 * np.sqrt(2.0 / 960))
+    walk = stage(1920, 1920, 1.0, model=None)
+    white = [stage(240, 240, 1.2), stage(480, 480, 1.1), stage(960, 960, 1.05)]
+    assert sm._rigid_refuted(white + [walk]) is None
+    assert sm._rigid_refuted(white[:2] + [stage(960, 960, 3.0, status="Maximum_Iterations_Exceeded"), walk]) is None
+    flare = [stage(240, 240, 0.958), stage(480, 480, 4.04), stage(960, 960, 3.72), walk]
+    refuted = sm._rigid_refuted(flare)
+    assert refuted["length_s"] == 960 and refuted["chi2_robust"] == 3.72
+    # rigid to the end (global-convergence draw 33: 1.77 at 480 s, white from 960 s): nothing refuted
+    draw33 = [stage(240, 240, 0.967), stage(480, 480, 1.775), stage(960, 960, 1.009), stage(3599, 3599, 1.006)]
+    assert sm._rigid_refuted(draw33) is None
 
 
 def test_knot_spacing_longer_than_the_arc_is_an_error(short_case):
