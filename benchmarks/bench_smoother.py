@@ -6,6 +6,7 @@ run are measured side by side on this machine (compare ratios, not seconds).
     python benchmarks/bench_smoother.py                 # model-consistent 1 h + shipped short/flare cases
     python benchmarks/bench_smoother.py --global 50     # plus N random true states (slow: ~1 min each)
     python benchmarks/bench_smoother.py --de-batch      # plus the published DE batch method on the same arcs
+                                                        # and on a dipole-free 10-min arc (its own model)
     python benchmarks/bench_smoother.py --variants      # plus the exact Hessian and scipy least_squares
                                                         # single shooting from the same seed
 
@@ -133,11 +134,16 @@ def run_one(case_path: Path, method: str = "smoother", hessian: str | None = Non
     return row
 
 
-def synthetic(tmp: Path, tag: str, duration: float, seed: int, field_error: bool, initial: str) -> Path:
+def synthetic(tmp: Path, tag: str, duration: float, seed: int, field_error: bool, initial: str,
+              dipole: bool = True) -> Path:
     d = tmp / tag
     d.mkdir(parents=True, exist_ok=True)
-    (d / "spec.toml").write_text(CONSISTENT.format(tag=tag, seed=seed, duration=duration, initial=initial,
-                                                   field_error=str(field_error).lower()))
+    spec = CONSISTENT.format(tag=tag, seed=seed, duration=duration, initial=initial,
+                             field_error=str(field_error).lower())
+    if not dipole:      # the published method's own model: no residual dipole, gravity gradient only
+        spec = spec.replace("[dipole]\nenabled = true", "[dipole]\nenabled = false")
+        assert "[dipole]\nenabled = false" in spec
+    (d / "spec.toml").write_text(spec)
     simulate_spec(d / "spec.toml", d / "case")
     return d / "case" / "case.toml"
 
@@ -157,6 +163,9 @@ def main(argv=None) -> int:
         arcs = [("consistent-10min", 600.0, False), ("consistent-1h", 3600.0, False),
                 ("consistent-3h", 10800.0, False), ("field-error-30nT-1h", 3600.0, True)]
         paths = [(tag, synthetic(tmp, tag, dur, 11, fe, fixed)) for tag, dur, fe in arcs]
+        if args.de_batch:   # an arc the published model describes exactly (no dipole): its search budget's test
+            paths.append(("consistent-nodipole-10min", synthetic(tmp, "consistent-nodipole-10min", 600.0, 11, False,
+                                                                 fixed, dipole=False)))
         paths += [(name, ROOT / "cases" / name / "case.toml") for name in ("avion-2023-09-30",
                                                                              "avion-2024-02-22-flare")]
         for tag, path in paths:
