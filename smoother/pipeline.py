@@ -57,8 +57,10 @@ def _progress_printer(stream=sys.stderr):
                 print(f"  seed: polished on the first {n} s, best cost {cost:.4g}", file=stream, flush=True)
         elif len(args) == 1 and isinstance(args[0], dict):
             s = args[0]
-            print(f"  smoother: {s['length_s']:.0f} s solved, {s['status']}, {s['iterations']} iterations, "
-                  f"chi2/n {s['chi2']:.3g}", file=stream, flush=True)
+            robust = f" (robust {s['chi2_robust']:.3g}, the acceptance test's)" if "chi2_robust" in s else ""
+            model = f", {s['model']} model" if s.get("model") else ""
+            print(f"  smoother: {s['length_s']:.0f} s solved{model}, {s['status']}, {s['iterations']} iterations, "
+                  f"chi2/n {s['chi2']:.3g}{robust}", file=stream, flush=True)
     return show
 
 

@@ -952,13 +952,13 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
                        "solve_s": sol.solve_s})
         if fallback is not None:
             stages[-1]["rigid_fallback"] = fallback
+        if rigid_stage:
+            stages[-1]["model"] = "rigid"
         if progress is not None:
             progress(stages[-1])
         prev = sol
         # an intermediate stage only has to show a right basin (a model switch or the stage's iteration
         # limit can leave it short of the noise level); the final fit is judged by chi2_accept
-        if rigid_stage:
-            stages[-1]["model"] = "rigid"
         if chi2r > limit and not last:
             # a wrong basin does not get better by growing the arc: give up on this start early
             stages[-1]["abandoned"] = True

@@ -145,3 +145,20 @@ def test_python_m_smoother_prints_no_traceback(tmp_path):
 def test_other_commands_parse(command):
     args = cli.build_parser().parse_args(command)
     assert callable(args.func)
+
+
+def test_the_progress_line_of_a_stage_shows_the_robust_chi_square_and_the_model():
+    """A stage's line names its model and the robust chi2/n the acceptance uses (outliers inflate the plain one)."""
+    import io
+
+    from smoother.pipeline import _progress_printer
+
+    out = io.StringIO()
+    show = _progress_printer(out)
+    show({"length_s": 960.0, "status": "Solve_Succeeded", "iterations": 38, "chi2": 162.0, "chi2_robust": 3.72,
+          "model": "rigid"})
+    show({"length_s": 1920.0, "status": "Solve_Succeeded", "iterations": 51, "chi2": 102.0, "chi2_robust": 1.003})
+    lines = out.getvalue().splitlines()
+    assert lines[0] == ("  smoother: 960 s solved, rigid model, Solve_Succeeded, 38 iterations, chi2/n 162 "
+                        "(robust 3.72, the acceptance test's)")
+    assert lines[1].startswith("  smoother: 1920 s solved, Solve_Succeeded,") and "robust 1" in lines[1]
