@@ -75,7 +75,8 @@ def assess(est: Estimate, arc: Arc, weak_sigma_deg: float = WEAK_SIGMA_DEG) -> d
     if weak_arc:
         parts.append(f"the attitude is weakly determined: {100 * frac:.0f} % of the readings have a "
                      f"1-sigma above {weak_sigma_deg:g} deg about their weakest axis (median "
-                     f"{np.median(sig):.2g} deg, {np.median(to_field):.0f} deg from the field direction)")
+                     f"{out['weak_axis_sigma_deg']['median']:.2g} deg, {out['weak_axis_to_field_deg']:.0f} deg "
+                     f"from the field direction)")
     if corr is not None and corr > K_OFFSET_CORRELATION_LIMIT:
         parts.append(f"k and the offsets are {corr:.3f} correlated (k and the bias are not separately determined)")
     if parts:

@@ -71,7 +71,7 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
     smoother, which checkpoints every window under ``checkpoint_dir`` (when
     given) and with ``resume`` continues from them.  Every method's result is
     assessed by `observability.assess` (``stats["observability"]``; a weakly
-    observable arc adds its sentence to ``stats["warnings"]``).
+    determined result adds its sentence to ``stats["warnings"]``).
     """
     from .observability import assess
 

@@ -67,8 +67,8 @@ class SmootherSettings:
                            "nothing the random walks must explain")
     rigid_stage_s: float = _f(960.0, "continuation stages up to this length fit the rigid model; longer ones "
                               "go on with it while its fit stays white noise (robust chi2/n within 4 sqrt(2/n) of "
-                              "1, with rigid_check on), else the random walks (intermediate stages are abandoned above robust chi2/n 10, the "
-                              "final fit judged by chi2_accept), s", minimum=0.0)
+                              "1, with rigid_check on), else the random walks (intermediate stages are abandoned "
+                              "above robust chi2/n 10, the final fit judged by chi2_accept), s", minimum=0.0)
     rigid_dipole_knot_s: float = _f(300.0, "dipole knot spacing of the rigid model, s", minimum=0.0,
                                     exclusive_minimum=True)
     robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))

@@ -934,7 +934,8 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         limit = max(settings.chi2_accept, STAGE_CHI2)
         fallback = None
         n_read = int(np.sum(sol.layout.reading >= 0))
-        if rigid_stage and (chi2r > limit or (not early and not (sol.success and chi2r <= white_limit(n_read)))):
+        white_fit = sol.success and chi2r <= white_limit(n_read)
+        if rigid_stage and (chi2r > limit or (not early and not white_fit)):
             # the rigid model could not reach this span from the last (global-convergence draw 18, 0.65 deg/s:
             # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin), or past
             # rigid_stage_s its fit is no longer white: the random walks take over from the last stage
@@ -946,7 +947,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
             chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
             rigid_stage = False
-        white = rigid_stage and sol.success and chi2r <= white_limit(n_read)
+        white = rigid_stage and white_fit          # False after a fallback: the stage is no longer rigid
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
                        "chi2": sol.chi2, "chi2_robust": chi2r, "n_readings": n_read, "build_s": sol.build_s,
                        "solve_s": sol.solve_s})
@@ -1093,7 +1094,6 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"{panels_choice['log_likelihood']['panels']:.1f}, walk "
                       f"{panels_choice['log_likelihood']['walk']:.1f})")
     best = None
-    best_stages: list = []
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
         cand = None
@@ -1130,8 +1130,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
         rank = (not whole, not sol.success, chi2r)
         if best is None or rank < best[2]:
-            best = (sol, chi2r, rank)
-            best_stages = stages
+            best = (sol, chi2r, rank, stages)
         if not whole:
             events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
                           f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
@@ -1141,7 +1140,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
             settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
         events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
-    sol, chi2r, rank = best
+    sol, chi2r, rank, best_stages = best
     accepted = chi2r <= settings.chi2_accept and not rank[0] and sol.success
     choice = None
     refuted = _rigid_refuted(best_stages) if accepted else None
