@@ -108,19 +108,30 @@ def state_derivative(x, m_body_Am2, b_gcrf_nT, r_gcrf_km, tau_body_Nm, inertia: 
     return att.join(att.split(att.derivative(q, w), 4) + att.split(rate_derivative(w, att.join(torque), inertia), 3))
 
 
-def rk4_step(x, dt_s, m_body_Am2, b0_gcrf_nT, b1_gcrf_nT, r0_gcrf_km, r1_gcrf_km, tau_body_Nm, inertia: Inertia):
+def rk4_step(x, dt_s, m_body_Am2, b0_gcrf_nT, b1_gcrf_nT, r0_gcrf_km, r1_gcrf_km, tau_body_Nm, inertia: Inertia,
+             k1=None, extra_dipole=None):
     """One classic Runge-Kutta step of length dt with field and position linear over the step.
 
-    The dipole and disturbance torque are held constant over the step.  Works
-    on batches (numpy) and symbols (CasADi) alike.
+    The dipole and disturbance torque are held constant over the step, apart
+    from ``extra_dipole(x, s)`` (A·m², body), a dipole that depends on the
+    state and on the fraction s of the step, evaluated at every stage (the
+    smoother's sunlit faces, whose illumination changes through a penumbra).
+    Works on batches (numpy) and symbols (CasADi) alike.  ``k1``: the
+    derivative at ``x`` if the caller already has it (the smoother's Hermite
+    interpolation to the readings uses it too).
     """
     bm = 0.5 * (b0_gcrf_nT + b1_gcrf_nT)
     rm = 0.5 * (r0_gcrf_km + r1_gcrf_km)
-    f = lambda xx, b, r: state_derivative(xx, m_body_Am2, b, r, tau_body_Nm, inertia)  # noqa: E731
-    k1 = f(x, b0_gcrf_nT, r0_gcrf_km)
-    k2 = f(x + 0.5 * dt_s * k1, bm, rm)
-    k3 = f(x + 0.5 * dt_s * k2, bm, rm)
-    k4 = f(x + dt_s * k3, b1_gcrf_nT, r1_gcrf_km)
+
+    def f(xx, b, r, s):
+        m = m_body_Am2 if extra_dipole is None else m_body_Am2 + extra_dipole(xx, s)
+        return state_derivative(xx, m, b, r, tau_body_Nm, inertia)
+
+    if k1 is None:
+        k1 = f(x, b0_gcrf_nT, r0_gcrf_km, 0.0)
+    k2 = f(x + 0.5 * dt_s * k1, bm, rm, 0.5)
+    k3 = f(x + 0.5 * dt_s * k2, bm, rm, 0.5)
+    k4 = f(x + dt_s * k3, b1_gcrf_nT, r1_gcrf_km, 1.0)
     return x + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
@@ -136,6 +147,19 @@ def reading(q, b_gcrf_nT, axis_onehot, k, bias_body_nT):
     return k * sum(sel[i] * (b_body[i] + bias[i]) for i in range(3))
 
 
+def hermite_basis(s):
+    """The cubic-Hermite basis (h00, h10, h01, h11) at fractions ``s`` of a step.
+
+    ``x(s) = h00 x0 + h10 h x0' + h01 x1 + h11 h x1'`` on a step of length h,
+    exact for cubics; its error on a rotation of angle φ per step is about
+    φ⁴/384 (the seed's propagation and the smoother read the readings' states
+    off their integrator steps with it).
+    """
+    s2 = s * s
+    s3 = s2 * s
+    return 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2
+
+
 def unit_normals(normals) -> np.ndarray:
     """Face normals (F, 3) scaled to unit length; ValueError when there are none or one is zero."""
     nrm = np.asarray(normals, dtype=float).reshape(-1, 3)
@@ -145,18 +169,28 @@ def unit_normals(normals) -> np.ndarray:
     return nrm / lengths
 
 
+#: Width of the terminator in `panel_cosines`' smooth positive part (a cosine; ~0.6 deg of incidence).
+PANEL_TERMINATOR_WIDTH = 0.01
+
+
 def panel_cosines(q, sun_gcrf, lit, normals) -> list:
     """Illuminated cosine of each face, ``max(0, n_f · A(q) s) lit`` (F entries), numpy or CasADi.
 
-    ``normals`` (F, 3) numeric unit normals, body axes; CasADi's ``max`` has the
-    subgradient 0/1 at the terminator.
+    ``normals`` (F, 3) numeric unit normals, body axes.  The positive part is
+    smoothed over the terminator, ``(c + sqrt(c² + ε²)) / 2`` with ε =
+    `PANEL_TERMINATOR_WIDTH` (at most ε/2 from ``max(0, c)``, at grazing
+    incidence, where cells give next to nothing anyway): with the faces'
+    dipole evaluated inside the smoother's RK4 stages, the kink of ``max``
+    tripled IPOPT's iterations (docs/design/smoother.md).
     """
     s_body = att.split(att.rotate(q, sun_gcrf), 3)
     symbolic = att.is_symbolic(s_body[0])
+    root = ca.sqrt if symbolic else np.sqrt
+    eps2 = PANEL_TERMINATOR_WIDTH ** 2
     out = []
     for nf in normals:
         c = sum(float(nf[i]) * s_body[i] for i in range(3))
-        out.append((ca.fmax(c, 0.0) if symbolic else np.maximum(c, 0.0)) * lit)
+        out.append(0.5 * (c + root(c * c + eps2)) * lit)
     return out
 
 

@@ -57,31 +57,36 @@ def step_grid(arc: Arc, step_s: float) -> Propagation:
     return Propagation(t_s=grid, left=left, frac=frac, b_gcrf_nT=b, r_gcrf_km=r)
 
 
-#: Mapped RK4 steppers by (inertia, batch size), least recently used dropped first.
+#: Propagators by (inertia, batch size, steps, threads), least recently used dropped first.
 _STEPPERS: dict = {}
 _MAX_STEPPERS = 32
 
 
-def _stepper(inertia: dyn.Inertia, n: int) -> ca.Function:
-    """One RK4 step of the model (`dynamics.rk4_step`, quaternion renormalised) for a batch of n states.
+def _propagator(inertia: dyn.Inertia, n: int, steps: int, threads: int) -> ca.Function:
+    """``steps`` RK4 steps of the model (`dynamics.rk4_step`, quaternion renormalised) for a batch of n states.
 
-    A CasADi function mapped over the batch: x (7, n), m (3, n), tau (3, n);
-    dt and the field and position at both ends shared.  Measured on the DE
-    search of a 120-s sub-arc (240 candidates, 2-s steps): ~10x faster than
-    the same `rk4_step` on numpy arrays, whose cost is per-operation overhead.
+    One CasADi call for the whole propagation: the step accumulated over the
+    grid (``mapaccum``, the dipole and disturbance torque carried along with
+    the state) and mapped over the batch on ``threads`` threads.  Inputs
+    z (13, n) = (x, m, tau) per member, dt (1, steps), b0, b1, r0, r1
+    (3, steps) the field and position at each step's ends, shared; output
+    (13, steps n): the states after each step, member by member.  Measured on
+    the DE search of a 120-s sub-arc (240 candidates, 2-s steps): the step as
+    numpy operations cost ~10x more (per-operation overhead), one call per
+    step ~2x more than one call per propagation (see docs/design/smoother.md).
     """
-    key = (tuple(np.ravel(inertia.J)), int(n))
+    key = (tuple(np.ravel(inertia.J)), int(n), int(steps), int(threads))
     f = _STEPPERS.pop(key, None)
     if f is None:
-        x = ca.SX.sym("x", 7)
-        m = ca.SX.sym("m", 3)
-        tau = ca.SX.sym("tau", 3)
+        z = ca.SX.sym("z", 13)
         dt = ca.SX.sym("dt")
         b0, b1, r0, r1 = (ca.SX.sym(name, 3) for name in ("b0", "b1", "r0", "r1"))
-        xn = dyn.rk4_step(x, dt, m, b0, b1, r0, r1, tau, inertia)
-        xn = ca.vertcat(xn[:4] / ca.norm_2(xn[:4]), xn[4:])
-        one = ca.Function("seed_step", [x, m, tau, dt, b0, b1, r0, r1], [xn])
-        f = one.map("seed_step_batch", "serial", int(n), [3, 4, 5, 6, 7], []) if n > 1 else one
+        xn = dyn.rk4_step(z[:7], dt, z[7:10], b0, b1, r0, r1, z[10:13], inertia)
+        zn = ca.vertcat(xn[:4] / ca.norm_2(xn[:4]), xn[4:], z[7:])
+        one = ca.Function("seed_step", [z, dt, b0, b1, r0, r1], [zn])
+        f = one.mapaccum("seed_propagation", int(steps))
+        if n > 1:
+            f = f.map("seed_propagation_batch", "thread" if threads > 1 else "serial", int(n), [1, 2, 3, 4, 5], [])
         while len(_STEPPERS) >= _MAX_STEPPERS:
             _STEPPERS.pop(next(iter(_STEPPERS)))
     _STEPPERS[key] = f
@@ -94,22 +99,24 @@ def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia
 
     x0 (P, 7), m (P, 3) -> (S+1, P, 7); quaternions renormalised each step.
     """
+    from .smoother import eval_threads
+
     x = np.array(x0, dtype=float)
     batch = x.shape[:-1]
     x = x.reshape(-1, 7)
     n = len(x)
-    m = np.broadcast_to(np.asarray(m_body_Am2, dtype=float), batch + (3,)).reshape(n, 3).T
-    tau = np.zeros((3, n)) if tau_body_Nm is None else \
-        np.broadcast_to(np.asarray(tau_body_Nm, dtype=float), batch + (3,)).reshape(n, 3).T
-    step = _stepper(inertia, n)
-    out = np.empty((len(prop.t_s), n, 7))
+    m = np.broadcast_to(np.asarray(m_body_Am2, dtype=float), batch + (3,)).reshape(n, 3)
+    tau = np.zeros((n, 3)) if tau_body_Nm is None else \
+        np.broadcast_to(np.asarray(tau_body_Nm, dtype=float), batch + (3,)).reshape(n, 3)
+    steps = len(prop.t_s) - 1
+    out = np.empty((steps + 1, n, 7))
     out[0] = x
-    xc = x.T
-    b, r = prop.b_gcrf_nT, prop.r_gcrf_km
-    for s in range(len(prop.t_s) - 1):
-        xc = step(xc, m, tau, prop.t_s[s + 1] - prop.t_s[s], b[s], b[s + 1], r[s], r[s + 1])
-        out[s + 1] = np.asarray(xc).T
-    return out.reshape((len(prop.t_s),) + batch + (7,))
+    if steps:
+        f = _propagator(inertia, n, steps, eval_threads() if n >= 8 else 1)
+        b, r = prop.b_gcrf_nT, prop.r_gcrf_km
+        z = f(np.hstack([x, m, tau]).T, np.diff(prop.t_s)[None], b[:-1].T, b[1:].T, r[:-1].T, r[1:].T)
+        out[1:] = np.asarray(z).reshape(13, n, steps)[:7].transpose(2, 1, 0)
+    return out.reshape((steps + 1,) + batch + (7,))
 
 
 def quaternions_at_readings(states: np.ndarray, prop: Propagation) -> np.ndarray:
@@ -119,9 +126,8 @@ def quaternions_at_readings(states: np.ndarray, prop: Propagation) -> np.ndarray
     qa, qb = a[..., :4], b[..., :4]
     da = att.derivative(qa, a[..., 4:]) * h
     db = att.derivative(qb, b[..., 4:]) * h
-    s = prop.frac[:, None, None]
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * qa + (s3 - 2 * s2 + s) * da + (-2 * s3 + 3 * s2) * qb + (s3 - s2) * db
+    h00, h10, h01, h11 = dyn.hermite_basis(prop.frac[:, None, None])
+    q = h00 * qa + h10 * da + h01 * qb + h11 * db
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 

@@ -23,8 +23,11 @@ class SmootherSettings:
     """Table ``[smoother]``: the multiple-shooting batch smoother of one arc."""
 
     shooting_interval_s: float = _f(20.0, "spacing of the shooting nodes, s", minimum=0.0, exclusive_minimum=True)
-    max_step_s: float = _f(2.0, "longest integrator step inside a shooting interval, s", minimum=0.0,
-                           exclusive_minimum=True)
+    max_step_s: float = _f(20.0, "longest RK4 step inside a shooting interval, s (the readings are read off the "
+                           "steps by Hermite interpolation)", minimum=0.0, exclusive_minimum=True)
+    max_step_deg: float = _f(10.0, "largest rotation per RK4 step at the fastest rate of the initial guess's "
+                             "trajectory, deg (the step is the shorter of this and max_step_s; see "
+                             "docs/design/smoother.md)", minimum=0.0, exclusive_minimum=True)
     dipole: str = _f("auto", "residual dipole model: none, constant, linear (piecewise linear in time, a random "
                      "walk between knots) or auto (linear when the arc holds two knot spacings, else constant)",
                      choices=("auto", "none", "constant", "linear"))

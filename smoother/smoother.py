@@ -9,12 +9,14 @@ Unknowns (all scaled to order one, see `_Scales`):
 - the residual dipole at dipole knots (none, constant, or piecewise linear);
 - optionally a constant process-noise torque per interval with a Gaussian prior.
 
-Each shooting interval is cut into ``S`` slots: one per reading inside it (a
-step to the reading's time), extra steps so that none is longer than
-``max_step_s``, a last step to the next node, and zero-length padding so all
-intervals have the same shape.  One RK4 step per slot (`dynamics.rk4_step`);
-the readings are `dynamics.reading`.  With every slot's data a parameter, the
-NLP depends only on ``(M, S, knots)`` and is built once per shape and reused
+Each shooting interval is integrated by P equal RK4 steps (`dynamics.rk4_step`),
+none longer than ``max_step_s`` nor turning the body more than ``max_step_deg``
+at the fastest rate of the initial guess (`integration_step`); the states at
+the readings, and at the step ends, are read off the steps by cubic Hermite
+interpolation with the dynamics' derivatives at both ends (S slots per
+interval, padded so all intervals have the same shape), and the readings are
+`dynamics.reading` there.  With every slot's data a parameter, the NLP
+depends only on ``(M, S, P, knots)`` and is built once per shape and reused
 (across continuation stages, windows and sweeps: `_SOLVERS`).
 
 Objective: ½‖E‖² with E the stacked residuals: readings ``(y − ŷ)/σ`` through a
@@ -50,57 +52,94 @@ M_SCALE_AM2 = 0.01         # dipole unknowns in units of 0.01 A m^2
 
 @dataclass(frozen=True)
 class Layout:
-    """Slot layout of an arc: M intervals of S slots.
+    """Step and slot layout of an arc: M shooting intervals of P RK4 steps and S slots.
 
-    ``node_t_s`` (M+1,); ``dt_s`` (M, S) slot step lengths; ``slot_t_s`` (M, S)
-    slot end times; ``reading`` (M, S) index of the reading at each slot or -1.
+    ``node_t_s`` (M+1,); ``step_s`` (M,) the length of each interval's P equal
+    steps; ``slot_t_s`` (M, S) slot times, in order; ``reading`` (M, S) index
+    of the reading at each slot or -1; ``slot_step`` (M, S) the step each slot
+    lies in and ``slot_frac`` (M, S) its fraction of that step.  The slots are
+    the readings and the step ends (the trajectory between readings, for warm
+    starts), padded with copies of the interval's end.
     """
 
     node_t_s: np.ndarray
-    dt_s: np.ndarray
+    step_s: np.ndarray
     slot_t_s: np.ndarray
     reading: np.ndarray
+    slot_step: np.ndarray
+    slot_frac: np.ndarray
+    P: int
 
     @property
     def M(self) -> int:
-        return self.dt_s.shape[0]
+        return self.slot_t_s.shape[0]
 
     @property
     def S(self) -> int:
-        return self.dt_s.shape[1]
+        return self.slot_t_s.shape[1]
 
 
 def make_layout(t_s: np.ndarray, interval_s: float, max_step_s: float, t_start_s: float | None = None,
                 t_stop_s: float | None = None) -> Layout:
-    """Cut the span of the reading times ``t_s`` into shooting intervals and slots."""
+    """Cut the span of the reading times ``t_s`` into shooting intervals, RK4 steps and slots."""
     t0 = float(t_s[0] if t_start_s is None else t_start_s)
     t1 = float(t_s[-1] if t_stop_s is None else t_stop_s)
     M = max(1, int(np.ceil((t1 - t0) / interval_s - 1e-9)))
     nodes = t0 + (t1 - t0) * np.arange(M + 1) / M
+    P = max(1, int(np.ceil((t1 - t0) / M / max_step_s - 1e-9)))
+    h = np.diff(nodes) / P
     which = np.clip(np.searchsorted(nodes, t_s, side="right") - 1, 0, M - 1)
-    rows_dt, rows_t, rows_r = [], [], []
+    rows = []
     for j in range(M):
         idx = np.nonzero(which == j)[0]
-        dts, ts, rs = [], [], []
-        t_prev = nodes[j]
-        for target, r in list(zip(t_s[idx], idx)) + [(nodes[j + 1], -1)]:
-            gap = target - t_prev
-            n_sub = max(1, int(np.ceil(gap / max_step_s - 1e-9)))
-            for s in range(1, n_sub + 1):
-                dts.append(gap / n_sub)
-                ts.append(t_prev + gap * s / n_sub)
-                rs.append(r if s == n_sub else -1)
-            t_prev = target
-        rows_dt.append(dts), rows_t.append(ts), rows_r.append(rs)
-    S = max(len(r) for r in rows_dt)
-    dt = np.zeros((M, S))
-    st = np.zeros((M, S))
+        ends = nodes[j] + h[j] * np.arange(1, P + 1)
+        ends[-1] = nodes[j + 1]
+        ts = np.concatenate([t_s[idx], ends])
+        rs = np.concatenate([idx, -np.ones(P, dtype=int)])
+        order = np.lexsort((rs < 0, ts))                 # by time, a reading before a step end at its time
+        ts, rs = ts[order], rs[order]
+        dup = np.concatenate([[False], (np.diff(ts) < 1e-9) & (rs[1:] < 0)])
+        rows.append((ts[~dup], rs[~dup]))
+    S = max(len(ts) for ts, _ in rows)
+    st = np.repeat(nodes[1:, None], S, axis=1)
     rd = -np.ones((M, S), dtype=int)
-    for j in range(M):
-        n = len(rows_dt[j])
-        dt[j, :n], st[j, :n], rd[j, :n] = rows_dt[j], rows_t[j], rows_r[j]
-        st[j, n:] = nodes[j + 1]
-    return Layout(node_t_s=nodes, dt_s=dt, slot_t_s=st, reading=rd)
+    for j, (ts, rs) in enumerate(rows):
+        st[j, :len(ts)], rd[j, :len(ts)] = ts, rs
+    pos = (st - nodes[:-1, None]) / h[:, None]
+    step = np.clip(np.floor(pos + 1e-9).astype(int), 0, P - 1)
+    frac = np.clip(pos - step, 0.0, 1.0)
+    return Layout(node_t_s=nodes, step_s=h, slot_t_s=st, reading=rd, slot_step=step, slot_frac=frac, P=P)
+
+
+def slot_coefficients(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Hermite weights (M, S, P+1) of each slot's state on its interval's step-end states and their derivatives.
+
+    A slot in step p at fraction s gets ``h00(s), h01(s)`` on the states at
+    ends p and p+1 and ``h h10(s), h h11(s)`` on their derivatives
+    (`dynamics.hermite_basis`).
+    """
+    M, S, P = layout.M, layout.S, layout.P
+    h00, h10, h01, h11 = dyn.hermite_basis(layout.slot_frac)
+    h = layout.step_s[:, None]
+    a = np.zeros((M, S, P + 1))
+    b = np.zeros((M, S, P + 1))
+    jj, ss = np.meshgrid(np.arange(M), np.arange(S), indexing="ij")
+    p = layout.slot_step
+    a[jj, ss, p], a[jj, ss, p + 1] = h00, h01
+    b[jj, ss, p], b[jj, ss, p + 1] = h * h10, h * h11
+    return a, b
+
+
+def integration_step(settings: SmootherSettings, rate_rad_s: float) -> float:
+    """RK4 step bound: ``max_step_s``, and no more than ``max_step_deg`` of rotation at ``rate_rad_s``."""
+    rate = max(float(rate_rad_s), 1e-12)
+    return float(min(settings.max_step_s, np.radians(settings.max_step_deg) / rate))
+
+
+def with_step_for(settings: SmootherSettings, x_traj: np.ndarray) -> SmootherSettings:
+    """``settings`` with ``max_step_s`` cut to the `integration_step` of the fastest rate of states (N, 7)."""
+    rate = float(np.max(np.linalg.norm(np.atleast_2d(x_traj)[:, 4:7], axis=1)))
+    return dataclasses.replace(settings, max_step_s=integration_step(settings, rate))
 
 
 def knot_times(t0_s: float, t1_s: float, spacing_s: float) -> np.ndarray:
@@ -215,41 +254,67 @@ _SOLVERS: dict = {}
 MAX_CACHED_PROBLEMS = 24
 
 
-def _interval_function(inertia: dyn.Inertia, S: int, normals: tuple = ()) -> ca.Function:
-    """One shooting interval: S RK4 slots from x0, readings residuals at each slot.
+def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:
+    """One shooting interval: P RK4 steps from x0, and the states and residuals at its S slots.
 
-    Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, dt (S),
-    b (3, S+1) nT, r (3, S+1) km, onehot (3, S), y (S), w (S) reading weight 0/1,
-    d (3F) face dipoles A m², sun (3, S) Sun unit vector GCRF and lit (S)
-    illumination at each slot's start (the faces' dipole is held over a slot,
-    evaluated at its first state, as the filter's is over a step).
-    Outputs: x_end (7), e (S) raw residuals (y − ŷ)·w, xs (7, S) slot states.
+    Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, h the
+    step length s, b (3, P+1) nT and r (3, P+1) km at the step ends, bs (3, S)
+    nT at the slots, onehot (3, S), y (S), w (S) reading weight 0/1, ca and cb
+    (P+1, S) the slots' Hermite weights on the step-end states and on their
+    derivatives (`slot_coefficients`), d (3F) face dipoles A m², sun (3, P+1) Sun
+    unit vector GCRF and lit (P+1) illumination at the step ends (linear over a
+    step; the faces' dipole is evaluated at every RK4 stage from its state).  A slot's state is read off the steps by cubic Hermite
+    interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
+    cost an interpolation each instead of an RK4 step each.
+    Returns the fit function, outputs x_end (7) and e (S) raw residuals
+    (y − ŷ)·w, and the slot function, output xs (7, S) slot states.
     """
     x0 = ca.SX.sym("x0", 7)
     m = ca.SX.sym("m", 3)
     tau = ca.SX.sym("tau", 3)
     k = ca.SX.sym("k")
     c = ca.SX.sym("c", 3)
-    dt = ca.SX.sym("dt", S)
-    b = ca.SX.sym("b", 3, S + 1)
-    r = ca.SX.sym("r", 3, S + 1)
+    h = ca.SX.sym("h")
+    b = ca.SX.sym("b", 3, P + 1)
+    r = ca.SX.sym("r", 3, P + 1)
+    bs = ca.SX.sym("bs", 3, S)
     oh = ca.SX.sym("oh", 3, S)
     y = ca.SX.sym("y", S)
     w = ca.SX.sym("w", S)
+    cx = ca.SX.sym("ca", P + 1, S)
+    cf = ca.SX.sym("cb", P + 1, S)
     nf = len(normals)
     d = ca.SX.sym("d", 3 * nf)
-    sun = ca.SX.sym("sun", 3, S)
-    lit = ca.SX.sym("lit", S)
+    sun = ca.SX.sym("sun", 3, P + 1)
+    lit = ca.SX.sym("lit", P + 1)
     x = x0
-    es, xs = [], []
+    xs_end, slopes = [x0], []
+    extra = None
+    for p in range(P):
+        if nf:      # Sun direction and illumination linear over the step (a penumbra lasts ~10 s)
+            def extra(xx, s, p=p):
+                return dyn.panel_dipole(xx[:4], (1 - s) * sun[:, p] + s * sun[:, p + 1],
+                                        (1 - s) * lit[p] + s * lit[p + 1], d, normals)
+        m_x = m + extra(x, 0.0) if nf else m
+        k1 = dyn.state_derivative(x, m_x, b[:, p], r[:, p], tau, inertia)
+        x = dyn.rk4_step(x, h, m, b[:, p], b[:, p + 1], r[:, p], r[:, p + 1], tau, inertia, k1=k1,
+                         extra_dipole=extra)
+        slopes.append(k1)
+        xs_end.append(x)
+    m_x = m + extra(x, 1.0) if nf else m
+    slopes.append(dyn.state_derivative(x, m_x, b[:, P], r[:, P], tau, inertia))
+    X = ca.horzcat(*xs_end)
+    Fd = ca.horzcat(*slopes)
+    xs = ca.mtimes(X, cx) + ca.mtimes(Fd, cf)                                    # (7, S)
+    q = ca.mtimes(X[:4, :], cx) + ca.mtimes(Fd[:4, :], cf)
+    es = []
     for s in range(S):
-        m_s = m + dyn.panel_dipole(x[:4], sun[:, s], lit[s], d, normals) if nf else m
-        x = dyn.rk4_step(x, dt[s], m_s, b[:, s], b[:, s + 1], r[:, s], r[:, s + 1], tau, inertia)
-        yhat = dyn.reading(x[:4], b[:, s + 1], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
+        yhat = dyn.reading(q[:, s], bs[:, s], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
         es.append(w[s] * (y[s] - yhat))
-        xs.append(x)
-    return ca.Function("interval", [x0, m, tau, k, c, dt, b, r, oh, y, w, d, sun, lit],
-                       [x, ca.vertcat(*es), ca.horzcat(*xs)])
+    args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit]
+    fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
+    slots = ca.Function("interval_slots", args, [xs])
+    return fit, slots
 
 
 def eval_threads() -> int:
@@ -302,7 +367,7 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
     return d[np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)]
 
 
-def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
+def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
            dipole_on: bool, threads: int = 1, patterns: dict | None = None, normals: tuple = ()) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
@@ -320,8 +385,9 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     """
     t0 = time.perf_counter()
     nf = len(normals)
-    interval = _interval_function(inertia, S, normals)
+    interval, interval_slots = _interval_functions(inertia, S, n_steps, normals)
     F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
+    F_slots = interval_slots.map(M)
     X = ca.MX.sym("X", 7, M + 1)
     ks = ca.MX.sym("k_s")
     C = ca.MX.sym("C", 3, nc)
@@ -339,8 +405,9 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     wfull = ca.vertcat(wvec, lifted)
     # parameters
     P = {
-        "dt": ca.MX.sym("dt", S, M), "b": ca.MX.sym("b", 3, (S + 1) * M), "r": ca.MX.sym("r", 3, (S + 1) * M),
-        "oh": ca.MX.sym("oh", 3, S * M), "y": ca.MX.sym("y", S, M), "w": ca.MX.sym("w", S, M),
+        "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M), "r": ca.MX.sym("r", 3, (n_steps + 1) * M),
+        "bs": ca.MX.sym("bs", 3, S * M), "oh": ca.MX.sym("oh", 3, S * M), "y": ca.MX.sym("y", S, M),
+        "w": ca.MX.sym("w", S, M), "ca": ca.MX.sym("ca", n_steps + 1, S * M), "cb": ca.MX.sym("cb", n_steps + 1, S * M),
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
@@ -350,8 +417,9 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
         "z0_mean": ca.MX.sym("z0_mean", 14 + 3 * nf), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14 + 3 * nf, 14 + 3 * nf),
         "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
-        # panels model: Sun direction and illumination at the slots' starts, prior sigma of a face dipole
-        "sun": ca.MX.sym("sun", 3, S * M if nf else 0), "lit": ca.MX.sym("lit", S if nf else 0, M if nf else 0),
+        # panels model: Sun direction and illumination at the step ends, prior sigma of a face dipole
+        "sun": ca.MX.sym("sun", 3, (n_steps + 1) * M if nf else 0),
+        "lit": ca.MX.sym("lit", n_steps + 1 if nf else 0, M if nf else 0),
         "prior_panel": ca.MX.sym("prior_panel"),
     }
     shapes = {"Wc": (M, nc), "Wm": (M, max(nm, 1)), "Wc0": (nc, 1), "Wm0": (max(nm, 1), 1)}
@@ -369,10 +437,12 @@ def _build(inertia: dyn.Inertia, M: int, S: int, nm: int, nc: int, torque: bool,
     m_int = M_SCALE_AM2 * Ml if dipole_on else ca.MX.zeros(3, M)
     tau_int = Tq * P["prior_tau"] if torque else ca.MX.zeros(3, M)
     d_int = ca.repmat(M_SCALE_AM2 * D, 1, M) if nf else ca.MX(0, M)
-    sun_int = P["sun"] if nf else ca.MX(3, S * M)
-    lit_int = P["lit"] if nf else ca.MX(S, M)
-    x_end, e_raw, xs = F(Xphys[:, :M], m_int, tau_int, P["k_ref"] * Kl, C_SCALE * Cl, P["dt"],
-                         P["b"], P["r"], P["oh"], P["y"], P["w"], d_int, sun_int, lit_int)
+    sun_int = P["sun"] if nf else ca.MX(3, (n_steps + 1) * M)
+    lit_int = P["lit"] if nf else ca.MX(n_steps + 1, M)
+    args = [Xphys[:, :M], m_int, tau_int, P["k_ref"] * Kl, C_SCALE * Cl, P["h"], P["b"], P["r"], P["bs"],
+            P["oh"], P["y"], P["w"], P["ca"], P["cb"], d_int, sun_int, lit_int]
+    x_end, e_raw = F(*args)
+    xs = F_slots(*args)
     r_norm = ca.vec(e_raw) / P["sigma"]
     e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
     e_terms = [e_read]
@@ -444,7 +514,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     dipole_on = model.dipole != "none"
     nm = len(model.dipole_knots_s) if dipole_on else 0
     threads = eval_threads()
-    key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
+    key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
            settings.robust, settings.hessian, settings.max_iter, dipole_on, threads, model.normals,
            dipole_densities(settings)[1] > 0)
     patterns = weight_patterns(layout, model)
@@ -454,7 +524,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     else:
         while len(_SOLVERS) >= MAX_CACHED_PROBLEMS:      # a long sweep meets many shapes: bound the memory
             _SOLVERS.pop(next(iter(_SOLVERS)))
-        _SOLVERS[key] = _build(inertia, layout.M, layout.S, nm, len(model.bias_knots_s), model.torque,
+        _SOLVERS[key] = _build(inertia, layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
                                settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals)
     return _SOLVERS[key]
 
@@ -528,20 +598,22 @@ class Solution:
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
                 sigma: float, k_ref: float, prior: Prior) -> np.ndarray:
     """Fill the NLP's parameter vector from the arc's data (order of `_build`'s P)."""
-    M, S = layout.M, layout.S
-    bound_t = np.concatenate([layout.node_t_s[:M, None], layout.slot_t_s], axis=1)   # (M, S+1)
-    b, r = arc.env_at(bound_t.ravel())
-    b = b.reshape(M, S + 1, 3)
-    r = r.reshape(M, S + 1, 3)
+    M, S, P = layout.M, layout.S, layout.P
+    ends_t = layout.node_t_s[:M, None] + layout.step_s[:, None] * np.arange(P + 1)[None, :]   # (M, P+1)
+    ends_t[:, -1] = layout.node_t_s[1:]
+    b, r = arc.env_at(ends_t.ravel())
     has = layout.reading >= 0
     ridx = layout.reading[has]
-    b[:, 1:][has] = arc.b_gcrf_nT[ridx]
-    r[:, 1:][has] = arc.r_gcrf_km[ridx]
+    bs = np.zeros((M, S, 3))
+    bs[has] = arc.b_gcrf_nT[ridx]
+    if np.any(~has):
+        bs[~has] = arc.env_at(layout.slot_t_s[~has])[0]
     oh = np.zeros((M, S, 3))
     oh[has] = arc.onehot()[ridx]
     y = np.zeros((M, S))
     y[has] = arc.y[ridx]
     w = has.astype(float)
+    ca_, cb_ = slot_coefficients(layout)
     mid = 0.5 * (layout.node_t_s[:-1] + layout.node_t_s[1:])
     Wc = hat_weights(mid, model.bias_knots_s)
     Wm = hat_weights(mid, model.dipole_knots_s) if model.dipole != "none" else np.zeros((M, 1))
@@ -570,13 +642,13 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         z0_mean[:len(prior.mean)] = prior.mean       # a 14-component prior leaves the faces free
         z0_info[:len(prior.mean), :len(prior.mean)] = prior.sqrt_info
     if model.n_faces:
-        sun, lit = sun_and_light(arc.epoch0, bound_t[:, :S].ravel(), r[:, :S].reshape(-1, 3))
-        sun, lit = sun.T, lit.reshape(M, S).T
+        sun, lit = sun_and_light(arc.epoch0, ends_t.ravel(), r)
+        sun, lit = sun.T, lit.reshape(M, P + 1).T
     else:
         sun, lit = np.zeros((3, 0)), np.zeros((0, 0))
     vals = {
-        "dt": layout.dt_s.T, "b": b.reshape(-1, 3).T, "r": r.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
-        "y": y.T, "w": w.T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
+        "h": layout.step_s, "b": b.T, "r": r.T, "bs": bs.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
+        "y": y.T, "w": w.T, "ca": ca_.reshape(-1, P + 1).T, "cb": cb_.reshape(-1, P + 1).T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
         "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
         "slope_m": slope_m, "prior_m2": prior_m2,
         "z0_mean": z0_mean, "z0_sqrt_info": z0_info,
@@ -608,7 +680,8 @@ def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> 
 def solve(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, model: Model, init: Initial,
           sigma: float, prior: Prior | None = None, layout: Layout | None = None) -> Solution:
     """Solve the NLP of one arc from ``init`` (states at the layout's nodes)."""
-    layout = layout or make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+    layout = layout or make_layout(arc.t_s, settings.shooting_interval_s,
+                                   with_step_for(settings, init.x_nodes).max_step_s)
     prob = get_problem(inertia, layout, model, settings)
     k_ref = float(init.k)
     prior = prior or Prior()
@@ -884,6 +957,10 @@ def sqrt_information(cov: np.ndarray, rcond: float = 1e-9) -> np.ndarray:
     return R
 
 
+#: Step of the propagation that finds the fastest rate of a start (`continuation`), s.
+RATE_PROBE_STEP_S = 2.0
+
+
 def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, start: "Initial",
                  t_start_s: float, covered_s: float, sigma: float, dipole: str,
                  prior: Prior | None = None, progress=None) -> tuple[Solution, list[dict]]:
@@ -903,6 +980,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             break
     x_start = start.x_nodes[0]
     k, c, m = start.k, start.c_knots[0], start.m_knots[0]
+    # the RK4 step from the fastest rate of the start's trajectory over the whole arc (torque-free motion
+    # alone changes |ω| along the polhode by up to the inertia ratio)
+    t_rate = t_start_s + np.arange(0.0, full + settings.shooting_interval_s, settings.shooting_interval_s)
+    traj = propagate_nodes(x_start, t_start_s, t_rate, arc, m, inertia, RATE_PROBE_STEP_S)
+    settings = with_step_for(settings, np.vstack([x_start[None], traj]))
     prev: Solution | None = None
     white = False            # the last stage was rigid and its residuals white noise
     for i, L in enumerate(lengths):

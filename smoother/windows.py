@@ -223,6 +223,7 @@ def rebuild_solution(r: WindowResult, arc: Arc, inertia: dyn.Inertia, settings: 
                      sigma: float) -> sm.Solution:
     """The `Solution` of a checkpointed window, recomputed exactly from its decision and parameter vectors."""
     w = r.window
+    settings = dataclasses.replace(settings, max_step_s=r.record["max_step_s"])
     sub = arc.slice(w.start_s, w.stop_s)
     layout = _layout(sub, w, settings)
     prob = sm.get_problem(inertia, layout, r.model, settings)
@@ -249,6 +250,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     # the windows keep one model (the case's) so that arrival costs and seams compare like with like
     found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
                              sigma, progress=progress, seed_result=seed_result)
+    settings = sm.with_step_for(settings, found.solution.x_nodes)
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
     init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
@@ -256,7 +258,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
     info = {"seed_s": found.stats["seed"]["wall_s"], "seed_attempts": len(found.stats["attempts"]),
-            "seed_events": found.stats["events"]}
+            "seed_events": found.stats["events"], "max_step_s": settings.max_step_s}
     return sol, chi2r, accepted, info
 
 
@@ -295,6 +297,8 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         record.update(start="DE seed", **info)
     else:
         prior, _ = sm.arrival_prior(prev, w.start_s)
+        settings = sm.with_step_for(settings, prev.x_nodes)
+        record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
         model = _model(w, settings, dipole)
         cur, stages = prev, []

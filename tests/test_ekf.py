@@ -281,7 +281,12 @@ def test_panel_dipole_follows_the_sunlit_cosines_and_vanishes_in_shadow():
     sun = np.array([0.6, 0.8, 0.0])                  # identity attitude: body = GCRF
     d = np.arange(12, dtype=float).reshape(4, 3) * 1e-3
     m = panel_dipole(q, sun, 1.0, d.ravel(), FACES)
-    assert np.allclose(m, 0.6 * d[0] + 0.8 * d[2])   # +x and +y lit, -x and -z not
+    assert np.allclose(m, 0.6 * d[0] + 0.8 * d[2], rtol=0, atol=0.01 * np.abs(d).max())   # +x, +y lit; -x, -z not
+    # exactly: the positive part smoothed over the terminator, (c + sqrt(c² + ε²)) / 2 (-z sits on it)
+    eps = dyn.PANEL_TERMINATOR_WIDTH
+    pos = [0.5 * (c + np.sqrt(c * c + eps * eps)) for c in (0.6, -0.6, 0.8, 0.0)]
+    assert np.allclose(m, sum(p * di for p, di in zip(pos, d)), rtol=1e-12, atol=0)
+    assert pos[3] == pytest.approx(eps / 2) and pos[1] < eps ** 2 / 2
     assert np.allclose(panel_dipole(q, sun, 0.0, d.ravel(), FACES), 0.0)
 
 

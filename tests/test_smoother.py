@@ -70,6 +70,12 @@ def short_case(tmp_path_factory):
     return case, build_arc(case), read_truth(d / "case" / "truth.csv")
 
 
+def _layout(arc, truth, settings):
+    """The layout of an arc with the RK4 step the smoother would take at the truth's fastest rate."""
+    step = sm.with_step_for(settings, np.hstack([truth.q, truth.omega_body_rad_s])).max_step_s
+    return sm.make_layout(arc.t_s, settings.shooting_interval_s, step)
+
+
 def _truth_initial(arc, truth, layout, model, k=0.0431, bias=(-12463.0, -9492.0, -10948.0),
                    m=(0.02, -0.01, 0.015)):
     idx = np.searchsorted(truth.t_s, layout.node_t_s - 1e-6)
@@ -83,7 +89,7 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     case, arc, truth = short_case
     arc = arc.slice(0.0, 580.0)                  # 29 intervals of exactly 20 s: every node is a truth row
     settings = SmootherSettings(robust="l2", dipole="constant")
-    layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+    layout = _layout(arc, truth, settings)
     model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
     prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
     init = _truth_initial(arc, truth, layout, model)
@@ -114,7 +120,7 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
     else:
         settings = SmootherSettings(robust="huber", dipole="constant")
     sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
-    layout = sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s)
+    layout = _layout(sub, truth, settings)
     model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], settings.dipole)
     assert (len(model.dipole_knots_s) > 2 and len(model.bias_knots_s) > 2) == knotted
     prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
@@ -233,7 +239,7 @@ def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
         case = load_case(tmp_path / name / "case" / "case.toml")
         arc, truth = build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
         inertia = dyn.Inertia(case.inertia_kg_m2)
-        layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+        layout = _layout(arc, truth, settings)
         model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
         sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
                        layout=layout)
@@ -264,7 +270,7 @@ def test_the_panels_model_follows_a_sunlit_face_dipole(tmp_path):
     for panels in (False, True):
         settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0,
                                     panels="on" if panels else "off")
-        layout = sm.make_layout(arc.t_s, settings.shooting_interval_s, settings.max_step_s)
+        layout = _layout(arc, truth, settings)
         model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
         sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
                        layout=layout)
@@ -333,7 +339,7 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
 
 
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
-    """`seed.propagate` (a mapped CasADi RK4 step) equals `dynamics.rk4_step` on numpy, renormalised each step."""
+    """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on numpy, renormalised each step."""
     from smoother import seed as sd
 
     case, arc, truth = short_case
@@ -367,7 +373,7 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
     out = {}
     for span in (SHORT_SPAN, 580.0):      # whole intervals of 20 s: every node is a truth row
         sub = arc.slice(arc.t_s[0], arc.t_s[0] + span)
-        layout = sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s)
+        layout = _layout(sub, truth, settings)
         model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
         sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
                        layout=layout)

@@ -76,6 +76,7 @@ def test_sqrt_information_is_a_pseudo_inverse_factor():
 def _chain(arc, truth, inertia, settings, ws):
     """Windows from a truth-initialised first window, each next one with the arrival cost; and the batch."""
     plan = wn.plan(arc.t_s, ws, INTERVAL_S)
+    settings = sm.with_step_for(settings, np.hstack([truth.q, truth.omega_body_rad_s]))
     results, prev = [], None
     for w in plan:
         sub = arc.slice(w.start_s, w.stop_s)
