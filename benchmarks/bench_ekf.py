@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/bench_ekf.py --arcs flare     # one arc
     .venv/bin/python benchmarks/bench_ekf.py --smoother       # also the batch smoother on the same arcs (slow)
     .venv/bin/python benchmarks/bench_ekf.py --ablation       # also the flare spec one defect at a time
+    .venv/bin/python benchmarks/bench_ekf.py --arcs flare --start-study   # the filter from the seed and the truth
 
 For every arc: the attitude-independent calibration (k against the truth), the DE
 seed of `smoother.seed.search` (its error at t0 and its wall time), and four EKF
@@ -44,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from smoother import attitude as att  # noqa: E402
 from smoother import dynamics as dyn  # noqa: E402
+from smoother import ekf  # noqa: E402
 from smoother.arc import Arc  # noqa: E402
 from smoother.calibration import calibrate_scale  # noqa: E402
 from smoother.case import load_case  # noqa: E402
@@ -108,6 +110,11 @@ VARIED = {
         disturbance={"sigma_Nm": 4e-8},
         sensor={"gap_count": 3, "gap_length_s": 40.0, "outlier_fraction": 0.002, "outlier_sigma": 200.0}),
 }
+#: More arcs, not in the default run (``--arcs default-21,...``): the default spec over 1 h with a random
+#: attitude and other run seeds, |w| up to 3, 1, 2, 0.6 deg/s (docs/design/ekf.md, convergence from the seed).
+MORE = {f"default-{seed}": (lambda seed=seed, rate=rate: _BASE.replace(
+    run={"seed": seed, "duration_s": 3600.0}, initial={"random": True, "max_rate_deg_s": rate}))
+    for seed, rate in ((21, 3.0), (22, 1.0), (23, 2.0), (24, 0.6))}
 
 
 class _Truth:
@@ -139,7 +146,7 @@ def load_arc(name: str):
         arc = build_arc(case)
         return (arc, read_truth(case.folder / "truth.csv", epoch0=arc.epoch0), dyn.Inertia(case.inertia_kg_m2),
                 float(case.truth["k"]), "shipped case cases/avion-2024-02-22-flare")
-    spec = VARIED[name]()
+    spec = {**VARIED, **MORE}[name]()
     sim = simulate(spec)
     w = np.degrees(np.linalg.norm(sim.omega_body_rad_s, axis=1))
     desc = (f"seed {spec.run.seed}, |w| {w.min():.2f}-{w.max():.2f} deg/s, inertia {spec.spacecraft.inertia_kg_m2}, "
@@ -291,6 +298,68 @@ def ablation() -> list[dict]:
     return out
 
 
+def start_study(name: str = "flare", lags_s=(60.0, 120.0)) -> dict:
+    """Is an arc's filter limited by its start?  The same filter from the DE seed and from the truth.
+
+    Starts: the DE seed (`ekf.seed_hypothesis`), the truth at the first reading with the seed's
+    covariance `ekf.SEED_SIGMA`, and the truth with a ten times smaller sigma; each model of
+    `ekf.AUTO_MODELS` run over the whole arc.  Per run: the 2-deg convergence time, the largest
+    error after 60 s, when, and there the error about the body-frame field direction (the
+    roll the single-axis readings see only through the dynamics) against its 1-sigma.  Then
+    a fixed-lag check of the panels filter from the seed: the RTS estimate at t from the
+    readings up to t + lag, every 10 s after 60 s (so a shorter excursion can be missed).
+    """
+    arc, truth, inertia, _, _ = load_arc(name)
+    cal = calibrate_scale(arc)
+    sd = search(arc, inertia, SeedSettings())
+    grid = ekf.step_grid(arc, EkfSettings().max_step_s)
+    seed_h = ekf.seed_hypothesis(sd, arc, inertia, cal.k)
+    x_true = np.concatenate([truth.q[0], truth.omega_body_rad_s[0], truth.dipole_Am2[0], truth.bias_nT[0]])
+    starts = {"DE seed": (seed_h.x0, seed_h.P0), "truth": (x_true, seed_h.P0),
+              "truth, sigma / 10": (x_true, seed_h.P0 / 100.0)}
+    rel = arc.t_s - arc.t_s[0]
+    b_body = np.asarray(att.rotate(truth.q, arc.b_gcrf_nT))
+    u = b_body / np.linalg.norm(b_body, axis=1, keepdims=True)
+    out = {"runs": [], "fixed_lag": []}
+    panels_from_seed = None
+    for label, (x0, P0) in starts.items():
+        for kind in ekf.AUTO_MODELS:
+            model = ekf.filter_model(EkfSettings(), kind)
+            xe, Pe = model.extend(x0, P0)
+            hist = ekf.filter_forward(arc, inertia, model, cal.k, xe, Pe, arc.sigma or 1.0, grid)
+            if label == "DE seed" and kind == "panels":
+                panels_from_seed = hist
+            e = att.error_rotvec(att.continuous_sign(hist.x_filt[:, :4]), truth.q)
+            ang = np.degrees(np.linalg.norm(e, axis=1))
+            i = int(np.argmax(np.where(rel >= 60.0, ang, -1.0)))
+            row = {"start": label, "model": kind, "converge_2deg_s": convergence_time_s(arc.t_s, ang, 2.0),
+                   "max_after_60s_deg": float(ang[i]), "at_s": float(rel[i]),
+                   "along_field_deg": float(np.degrees(e[i] @ u[i])),
+                   "along_field_sigma_deg": float(np.degrees(np.sqrt(u[i] @ hist.P_filt[i, :3, :3] @ u[i])))}
+            out["runs"].append(row)
+            print(f"{name} {label:18s} {kind:7s} t<2 {_fmt(row['converge_2deg_s'], '{:.0f}'):>5s} s, max after 60 s "
+                  f"{row['max_after_60s_deg']:.2f} deg at {row['at_s']:.0f} s, about the field "
+                  f"{row['along_field_deg']:+.2f} deg (sigma {row['along_field_sigma_deg']:.2f})", flush=True)
+    h = panels_from_seed
+    for lag in lags_s:
+        ts = np.arange(60.0, rel[-1] - lag, 10.0)
+        err = []
+        for t in ts:
+            i = int(np.searchsorted(rel, t))
+            lo, hi = max(0, i - 1), min(int(np.searchsorted(rel, t + lag)) + 1, arc.n)
+            xs, _ = ekf.rts_smooth(ekf.FilterHistory(**{f: getattr(h, f)[lo:hi]
+                                                        for f in ekf.FilterHistory.__dataclass_fields__}))
+            err.append(float(np.degrees(att.error_angle_rad(xs[i - lo, :4], truth.q[i]))))
+        err = np.array(err)
+        row = {"lag_s": lag, "max_deg": float(err.max()), "at_s": float(ts[np.argmax(err)]),
+               "rms_deg": float(np.sqrt(np.mean(err ** 2))), "samples_above_2deg": int(np.sum(err >= 2.0))}
+        out["fixed_lag"].append(row)
+        print(f"{name} fixed lag {lag:.0f} s (panels, from the seed): max {row['max_deg']:.2f} deg at "
+              f"{row['at_s']:.0f} s, RMS {row['rms_deg']:.2f}, {row['samples_above_2deg']} of {len(ts)} samples "
+              f">= 2 deg", flush=True)
+    return out
+
+
 def _fmt(x, f="{:.2f}"):
     return "-" if x is None else f.format(x)
 
@@ -324,9 +393,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--arcs", default="flare," + ",".join(VARIED), help="comma-separated arc names")
     ap.add_argument("--smoother", action="store_true", help="also run the batch smoother on every arc (slow)")
     ap.add_argument("--ablation", action="store_true", help="also the one-defect-at-a-time study of the flare spec")
+    ap.add_argument("--start-study", action="store_true",
+                    help="also each arc's filter from the DE seed and from the truth (is the start the limit?)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ekf.json"))
     args = ap.parse_args(argv)
     abl = ablation() if args.ablation else None
+    study = {n: start_study(n) for n in args.arcs.split(",")} if args.start_study else None
     results = []
     for name in args.arcs.split(","):
         results.append(bench_arc(name, args.smoother))
@@ -339,6 +411,8 @@ def main(argv=None) -> dict:
            "arcs": results}
     if abl is not None:
         doc["ablation"] = abl
+    if study is not None:
+        doc["start_study"] = study
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1, default=float) + "\n")
     return doc
