@@ -306,8 +306,8 @@ def start_study(name: str = "flare", lags_s=(60.0, 120.0)) -> dict:
     `ekf.AUTO_MODELS` run over the whole arc.  Per run: the 2-deg convergence time, the largest
     error after 60 s, when, and there the error about the body-frame field direction (the
     roll the single-axis readings see only through the dynamics) against its 1-sigma.  Then
-    a fixed-lag check of the panels filter from the seed: the RTS estimate at t from the
-    readings up to t + lag, every 10 s after 60 s (so a shorter excursion can be missed).
+    a fixed-lag check of the panels filter from the seed: at every reading after 60 s, the RTS
+    estimate from the readings up to t + lag.
     """
     arc, truth, inertia, _, _ = load_arc(name)
     cal = calibrate_scale(arc)
@@ -341,22 +341,22 @@ def start_study(name: str = "flare", lags_s=(60.0, 120.0)) -> dict:
                   f"{row['max_after_60s_deg']:.2f} deg at {row['at_s']:.0f} s, about the field "
                   f"{row['along_field_deg']:+.2f} deg (sigma {row['along_field_sigma_deg']:.2f})", flush=True)
     h = panels_from_seed
+    fields = ekf.FilterHistory.__dataclass_fields__
     for lag in lags_s:
-        ts = np.arange(60.0, rel[-1] - lag, 10.0)
-        err = []
-        for t in ts:
-            i = int(np.searchsorted(rel, t))
-            lo, hi = max(0, i - 1), min(int(np.searchsorted(rel, t + lag)) + 1, arc.n)
-            xs, _ = ekf.rts_smooth(ekf.FilterHistory(**{f: getattr(h, f)[lo:hi]
-                                                        for f in ekf.FilterHistory.__dataclass_fields__}))
-            err.append(float(np.degrees(att.error_angle_rad(xs[i - lo, :4], truth.q[i]))))
-        err = np.array(err)
-        row = {"lag_s": lag, "max_deg": float(err.max()), "at_s": float(ts[np.argmax(err)]),
-               "rms_deg": float(np.sqrt(np.mean(err ** 2))), "samples_above_2deg": int(np.sum(err >= 2.0))}
+        rows = np.flatnonzero((rel >= 60.0) & (rel <= rel[-1] - lag))
+        err = np.empty(len(rows))
+        for j, i in enumerate(rows):
+            hi = min(int(np.searchsorted(rel, rel[i] + lag, side="right")), arc.n)
+            xs, _ = ekf.rts_smooth(ekf.FilterHistory(**{f: getattr(h, f)[i:hi] for f in fields}))
+            err[j] = np.degrees(att.error_angle_rad(xs[0, :4], truth.q[i]))
+        row = {"lag_s": lag, "max_deg": float(err.max()), "at_s": float(rel[rows[np.argmax(err)]]),
+               "rms_deg": float(np.sqrt(np.mean(err ** 2))),
+               "converge_2deg_s": convergence_time_s(arc.t_s[rows], err, 2.0),
+               "readings_above_2deg": int(np.sum(err >= 2.0)), "readings": int(len(rows))}
         out["fixed_lag"].append(row)
-        print(f"{name} fixed lag {lag:.0f} s (panels, from the seed): max {row['max_deg']:.2f} deg at "
-              f"{row['at_s']:.0f} s, RMS {row['rms_deg']:.2f}, {row['samples_above_2deg']} of {len(ts)} samples "
-              f">= 2 deg", flush=True)
+        print(f"{name} fixed lag {lag:.0f} s (panels, from the seed; 60 s to the end minus the lag): max "
+              f"{row['max_deg']:.2f} deg at {row['at_s']:.0f} s, RMS {row['rms_deg']:.2f}, "
+              f"{row['readings_above_2deg']} of {row['readings']} readings >= 2 deg", flush=True)
     return out
 
 
