@@ -250,8 +250,10 @@ class _Problem:
 
 
 _SOLVERS: dict = {}
-#: Built problems kept (least recently used dropped first): a sweep worker grew to 2 GB unbounded.
-MAX_CACHED_PROBLEMS = 24
+#: Built problems kept (least recently used dropped first): a sweep worker grew to 2 GB unbounded, and one
+#: 1-h panels problem holds ~0.3 GB built plus ~0.2 GB after a solve and ~0.1 GB of covariance Jacobians
+#: (measured 2026-12-16).  A window's warm stages use three shapes, a continuation five or six.
+MAX_CACHED_PROBLEMS = 8
 
 
 def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:

@@ -297,7 +297,10 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         record.update(start="DE seed", **info)
     else:
         prior, _ = sm.arrival_prior(prev, w.start_s)
-        settings = sm.with_step_for(settings, prev.x_nodes)
+        # never a longer step than the last window's: a rate wandering about a threshold would otherwise
+        # change the problem's shape (a build, and a cached problem more) from window to window
+        settings = sm.with_step_for(dataclasses.replace(settings, max_step_s=min(
+            settings.max_step_s, float(np.max(prev.layout.step_s)))), prev.x_nodes)
         record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
         model = _model(w, settings, dipole)
