@@ -65,7 +65,9 @@ def one(case_path: Path, hours: float, work: Path, resume: bool = False) -> dict
     seams = st.get("seams") or []
     row["largest_seam_jump_over_sigma"] = max((s["jump_over_sigma"] for s in seams), default=None)
     row["events"] = st.get("events", [])
-    row["reseeds"] = sum(e.get("kind") == "re-seed" for e in row["events"])
+    # a windowed run's events are records; an arc of one window goes the single-arc way, whose are sentences
+    row["reseeds"] = sum((e.get("kind") == "re-seed") if isinstance(e, dict) else ("re-seeding" in e)
+                         for e in row["events"])
     try:
         e = errors(est, truth, case.truth.get("k"))
         row.update({k: v for k, v in e.as_dict().items() if isinstance(v, (int, float, bool)) or v is None})
