@@ -163,9 +163,10 @@ def main(argv=None) -> int:
         arcs = [("consistent-10min", 600.0, False), ("consistent-1h", 3600.0, False),
                 ("consistent-3h", 10800.0, False), ("field-error-30nT-1h", 3600.0, True)]
         paths = [(tag, synthetic(tmp, tag, dur, 11, fe, fixed)) for tag, dur, fe in arcs]
-        if args.de_batch:   # an arc the published model describes exactly (no dipole): its search budget's test
-            paths.append(("consistent-nodipole-10min", synthetic(tmp, "consistent-nodipole-10min", 600.0, 11, False,
-                                                                 fixed, dipole=False)))
+        if args.de_batch:   # arcs the published model describes exactly (no dipole): its search budget's test,
+            # and the 1-h speed comparison on an arc where the published method is not handicapped
+            for tag, dur in (("consistent-nodipole-10min", 600.0), ("consistent-nodipole-1h", 3600.0)):
+                paths.append((tag, synthetic(tmp, tag, dur, 11, False, fixed, dipole=False)))
         paths += [(name, ROOT / "cases" / name / "case.toml") for name in ("avion-2023-09-30",
                                                                              "avion-2024-02-22-flare")]
         for tag, path in paths:
