@@ -389,3 +389,31 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
     obs = assess(long_, sub)
     assert obs["verdict"] == "well determined" and obs["warning"] is None, obs
     assert obs["weak_axis_sigma_deg"]["median"] < 0.5
+
+
+def test_steps_and_slots_cover_every_reading_and_hermite_weights_are_exact_for_cubics():
+    """The layout puts each reading in exactly one slot at its own time, steps of at most the bound, and the
+    slots' Hermite weights reproduce a cubic from its values and slopes at the step ends (the claim behind
+    reading the readings off the RK4 steps)."""
+    t = np.concatenate([np.arange(0.0, 100.0), np.arange(150.0, 300.0, 0.7)])     # a 50-s gap, then 0.7 s
+    layout = sm.make_layout(t, 20.0, 6.0)
+    assert layout.P == 4 and np.allclose(layout.step_s, np.diff(layout.node_t_s) / 4)
+    has = layout.reading >= 0
+    assert np.array_equal(np.sort(layout.reading[has]), np.arange(len(t)))
+    np.testing.assert_allclose(layout.slot_t_s[has], t[layout.reading[has]], atol=1e-12)
+    start = layout.node_t_s[:-1, None] + layout.step_s[:, None] * (layout.slot_step + layout.slot_frac)
+    np.testing.assert_allclose(start, layout.slot_t_s, atol=1e-9)
+    assert np.all(np.diff(layout.slot_t_s, axis=1) >= -1e-12)                      # in time order
+    a, b = sm.slot_coefficients(layout)
+    ends = layout.node_t_s[:-1, None] + layout.step_s[:, None] * np.arange(layout.P + 1)   # (M, P+1)
+    poly = np.polynomial.Polynomial([0.3, -1.2, 0.05, 2e-4])
+    x, dx = poly(ends), poly.deriv()(ends)
+    got = np.einsum("msp,mp->ms", a, x) + np.einsum("msp,mp->ms", b, dx)
+    np.testing.assert_allclose(got, poly(layout.slot_t_s), rtol=1e-12, atol=1e-9)
+    # the step bound: max_step_s, or max_step_deg of rotation at the fastest rate
+    settings = SmootherSettings()
+    assert sm.integration_step(settings, np.radians(2.0)) == pytest.approx(settings.max_step_deg / 2.0)
+    assert sm.integration_step(settings, 1e-6) == settings.max_step_s
+    states = np.zeros((3, 7))
+    states[:, 4] = np.radians([0.5, 4.0, 1.0])
+    assert sm.with_step_for(settings, states).max_step_s == pytest.approx(settings.max_step_deg / 4.0)
