@@ -57,25 +57,26 @@ def step_grid(arc: Arc, step_s: float) -> Propagation:
     return Propagation(t_s=grid, left=left, frac=frac, b_gcrf_nT=b, r_gcrf_km=r)
 
 
-#: Propagators by (inertia, batch size, steps, threads), least recently used dropped first.
+#: Propagators by (inertia, batch size, steps), least recently used dropped first.
 _STEPPERS: dict = {}
 _MAX_STEPPERS = 32
 
 
-def _propagator(inertia: dyn.Inertia, n: int, steps: int, threads: int) -> ca.Function:
+def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
     """``steps`` RK4 steps of the model (`dynamics.rk4_step`, quaternion renormalised) for a batch of n states.
 
     One CasADi call for the whole propagation: the step accumulated over the
     grid (``mapaccum``, the dipole and disturbance torque carried along with
-    the state) and mapped over the batch on ``threads`` threads.  Inputs
+    the state) and mapped over the batch.  Inputs
     z (13, n) = (x, m, tau) per member, dt (1, steps), b0, b1, r0, r1
     (3, steps) the field and position at each step's ends, shared; output
     (13, steps n): the states after each step, member by member.  Measured on
     the DE search of a 120-s sub-arc (240 candidates, 2-s steps): the step as
-    numpy operations cost ~10x more (per-operation overhead), one call per
-    step ~2x more than one call per propagation (see docs/design/smoother.md).
+    numpy operations cost ~10x more (per-operation overhead); one call per
+    step 3.4 s of calls against 2.5 s; a map on two threads 4.6 s, slower
+    than serial (docs/design/smoother.md).
     """
-    key = (tuple(np.ravel(inertia.J)), int(n), int(steps), int(threads))
+    key = (tuple(np.ravel(inertia.J)), int(n), int(steps))
     f = _STEPPERS.pop(key, None)
     if f is None:
         z = ca.SX.sym("z", 13)
@@ -86,7 +87,7 @@ def _propagator(inertia: dyn.Inertia, n: int, steps: int, threads: int) -> ca.Fu
         one = ca.Function("seed_step", [z, dt, b0, b1, r0, r1], [zn])
         f = one.mapaccum("seed_propagation", int(steps))
         if n > 1:
-            f = f.map("seed_propagation_batch", "thread" if threads > 1 else "serial", int(n), [1, 2, 3, 4, 5], [])
+            f = f.map("seed_propagation_batch", "serial", int(n), [1, 2, 3, 4, 5], [])
         while len(_STEPPERS) >= _MAX_STEPPERS:
             _STEPPERS.pop(next(iter(_STEPPERS)))
     _STEPPERS[key] = f
@@ -99,8 +100,6 @@ def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia
 
     x0 (P, 7), m (P, 3) -> (S+1, P, 7); quaternions renormalised each step.
     """
-    from .smoother import eval_threads
-
     x = np.array(x0, dtype=float)
     batch = x.shape[:-1]
     x = x.reshape(-1, 7)
@@ -112,7 +111,7 @@ def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia
     out = np.empty((steps + 1, n, 7))
     out[0] = x
     if steps:
-        f = _propagator(inertia, n, steps, eval_threads() if n >= 8 else 1)
+        f = _propagator(inertia, n, steps)
         b, r = prop.b_gcrf_nT, prop.r_gcrf_km
         z = f(np.hstack([x, m, tau]).T, np.diff(prop.t_s)[None], b[:-1].T, b[1:].T, r[:-1].T, r[1:].T)
         out[1:] = np.asarray(z).reshape(13, n, steps)[:7].transpose(2, 1, 0)
