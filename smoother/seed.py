@@ -58,8 +58,8 @@ def step_grid(arc: Arc, step_s: float) -> Propagation:
 
 
 #: Propagators by (inertia, batch size, steps), least recently used dropped first.
-_STEPPERS: dict = {}
-_MAX_STEPPERS = 32
+_PROPAGATORS: dict = {}
+_MAX_PROPAGATORS = 32
 
 
 def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
@@ -77,7 +77,7 @@ def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
     than serial (docs/design/smoother.md).
     """
     key = (tuple(np.ravel(inertia.J)), int(n), int(steps))
-    f = _STEPPERS.pop(key, None)
+    f = _PROPAGATORS.pop(key, None)
     if f is None:
         z = ca.SX.sym("z", 13)
         dt = ca.SX.sym("dt")
@@ -88,9 +88,9 @@ def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
         f = one.mapaccum("seed_propagation", int(steps))
         if n > 1:
             f = f.map("seed_propagation_batch", "serial", int(n), [1, 2, 3, 4, 5], [])
-        while len(_STEPPERS) >= _MAX_STEPPERS:
-            _STEPPERS.pop(next(iter(_STEPPERS)))
-    _STEPPERS[key] = f
+        while len(_PROPAGATORS) >= _MAX_PROPAGATORS:
+            _PROPAGATORS.pop(next(iter(_PROPAGATORS)))
+    _PROPAGATORS[key] = f
     return f
 
 

@@ -79,6 +79,13 @@ class Layout:
         return self.slot_t_s.shape[1]
 
 
+def _step_ends(node_t_s: np.ndarray, P: int) -> np.ndarray:
+    """Times (M, P+1) of the ends of each interval's P equal steps, the interval's own nodes first and last."""
+    ends = node_t_s[:-1, None] + np.diff(node_t_s)[:, None] * np.arange(P + 1)[None, :] / P
+    ends[:, -1] = node_t_s[1:]
+    return ends
+
+
 def make_layout(t_s: np.ndarray, interval_s: float, max_step_s: float, t_start_s: float | None = None,
                 t_stop_s: float | None = None) -> Layout:
     """Cut the span of the reading times ``t_s`` into shooting intervals, RK4 steps and slots."""
@@ -88,13 +95,12 @@ def make_layout(t_s: np.ndarray, interval_s: float, max_step_s: float, t_start_s
     nodes = t0 + (t1 - t0) * np.arange(M + 1) / M
     P = max(1, int(np.ceil((t1 - t0) / M / max_step_s - 1e-9)))
     h = np.diff(nodes) / P
+    ends = _step_ends(nodes, P)
     which = np.clip(np.searchsorted(nodes, t_s, side="right") - 1, 0, M - 1)
     rows = []
     for j in range(M):
         idx = np.nonzero(which == j)[0]
-        ends = nodes[j] + h[j] * np.arange(1, P + 1)
-        ends[-1] = nodes[j + 1]
-        ts = np.concatenate([t_s[idx], ends])
+        ts = np.concatenate([t_s[idx], ends[j, 1:]])
         rs = np.concatenate([idx, -np.ones(P, dtype=int)])
         order = np.lexsort((rs < 0, ts))                 # by time, a reading before a step end at its time
         ts, rs = ts[order], rs[order]
@@ -263,9 +269,10 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     step length s, b (3, P+1) nT and r (3, P+1) km at the step ends, bs (3, S)
     nT at the slots, onehot (3, S), y (S), w (S) reading weight 0/1, ca and cb
     (P+1, S) the slots' Hermite weights on the step-end states and on their
-    derivatives (`slot_coefficients`), d (3F) face dipoles A m², sun (3, P+1) Sun
-    unit vector GCRF and lit (P+1) illumination at the step ends (linear over a
-    step; the faces' dipole is evaluated at every RK4 stage from its state).  A slot's state is read off the steps by cubic Hermite
+    derivatives (`slot_coefficients`), d (3F) face dipoles A m², sun (3, P+1)
+    Sun unit vector GCRF and lit (P+1) illumination at the step ends (linear
+    over a step; the faces' dipole is evaluated at every RK4 stage from its
+    state).  A slot's state is read off the steps by cubic Hermite
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
@@ -308,7 +315,7 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     X = ca.horzcat(*xs_end)
     Fd = ca.horzcat(*slopes)
     xs = ca.mtimes(X, cx) + ca.mtimes(Fd, cf)                                    # (7, S)
-    q = ca.mtimes(X[:4, :], cx) + ca.mtimes(Fd[:4, :], cf)
+    q = xs[:4, :]               # SX is elementwise: the fit function holds only these rows' expressions
     es = []
     for s in range(S):
         yhat = dyn.reading(q[:, s], bs[:, s], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
@@ -369,8 +376,9 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
     return d[np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)]
 
 
-def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool, settings: SmootherSettings,
-           dipole_on: bool, threads: int = 1, patterns: dict | None = None, normals: tuple = ()) -> _Problem:
+def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
+           settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
+           normals: tuple = ()) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -407,9 +415,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     wfull = ca.vertcat(wvec, lifted)
     # parameters
     P = {
-        "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M), "r": ca.MX.sym("r", 3, (n_steps + 1) * M),
-        "bs": ca.MX.sym("bs", 3, S * M), "oh": ca.MX.sym("oh", 3, S * M), "y": ca.MX.sym("y", S, M),
-        "w": ca.MX.sym("w", S, M), "ca": ca.MX.sym("ca", n_steps + 1, S * M), "cb": ca.MX.sym("cb", n_steps + 1, S * M),
+        "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M),
+        "r": ca.MX.sym("r", 3, (n_steps + 1) * M), "bs": ca.MX.sym("bs", 3, S * M), "oh": ca.MX.sym("oh", 3, S * M),
+        "y": ca.MX.sym("y", S, M), "w": ca.MX.sym("w", S, M),
+        "ca": ca.MX.sym("ca", n_steps + 1, S * M), "cb": ca.MX.sym("cb", n_steps + 1, S * M),
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
@@ -601,8 +610,7 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
                 sigma: float, k_ref: float, prior: Prior) -> np.ndarray:
     """Fill the NLP's parameter vector from the arc's data (order of `_build`'s P)."""
     M, S, P = layout.M, layout.S, layout.P
-    ends_t = layout.node_t_s[:M, None] + layout.step_s[:, None] * np.arange(P + 1)[None, :]   # (M, P+1)
-    ends_t[:, -1] = layout.node_t_s[1:]
+    ends_t = _step_ends(layout.node_t_s, P)
     b, r = arc.env_at(ends_t.ravel())
     has = layout.reading >= 0
     ridx = layout.reading[has]
@@ -650,7 +658,8 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         sun, lit = np.zeros((3, 0)), np.zeros((0, 0))
     vals = {
         "h": layout.step_s, "b": b.T, "r": r.T, "bs": bs.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
-        "y": y.T, "w": w.T, "ca": ca_.reshape(-1, P + 1).T, "cb": cb_.reshape(-1, P + 1).T, "Wc": Wc, "Wm": Wm, "sigma": sigma, "k_ref": k_ref,
+        "y": y.T, "w": w.T, "ca": ca_.reshape(-1, P + 1).T, "cb": cb_.reshape(-1, P + 1).T, "Wc": Wc, "Wm": Wm,
+        "sigma": sigma, "k_ref": k_ref,
         "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
         "slope_m": slope_m, "prior_m2": prior_m2,
         "z0_mean": z0_mean, "z0_sqrt_info": z0_info,

@@ -339,7 +339,8 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
 
 
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
-    """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on numpy, renormalised each step."""
+    """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on
+    numpy, renormalised each step."""
     from smoother import seed as sd
 
     case, arc, truth = short_case
