@@ -604,6 +604,7 @@ class Solution:
     p_val: np.ndarray
     problem: _Problem = field(repr=False)
     d_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    root: np.ndarray | None = field(default=None, repr=False)     # `covariance_root`, once computed
 
 
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
@@ -738,31 +739,79 @@ def _theta_map(q: np.ndarray) -> np.ndarray:
     return np.stack(cols, axis=-1) / np.linalg.norm(q, axis=-1)[..., None, None]
 
 
-def covariance(sol: Solution) -> np.ndarray:
-    """Covariance (n_w, n_w) of the scaled unknowns from the Gauss-Newton information and the constraints.
+def _reduced(prob: _Problem, w: np.ndarray, G: sp.spmatrix) -> tuple[np.ndarray, "spla.SuperLU", np.ndarray]:
+    """A basis Z (n_w, r) of the constraints' null space {dw : G dw = 0}, its dependent columns' LU, and them.
 
-    The top-left block of inv([[JᵀJ, Gᵀ], [G, 0]]) (Bard 1974, constrained
-    least squares), with J the Jacobian of the stacked residuals E and G that
-    of the continuity and norm constraints.  The readings' σ is already inside E.
+    The constraints are the continuity of every node after the first and the
+    first quaternion's norm, so the dependent unknowns are the nodes 1..M and
+    the first quaternion's largest component: G's block on them is block
+    bidiagonal with -I on its diagonal and nonsingular.  The free unknowns
+    (the first state's other components, k, offsets, dipole, torques, faces)
+    number r = n_w - n_g, a few hundred at most, against n_w + n_g for the
+    KKT system.
     """
-    prob = sol.problem
-    J = prob.jac_e(sol.w_opt, sol.p_val)
-    G = prob.jac_g(sol.w_opt, sol.p_val)
-    H = (J.T @ J).tocsc()
-    n, m = H.shape[0], G.shape[0]
-    K = sp.bmat([[H, G.T], [G, None]], format="csc")
-    rhs = np.zeros((n + m, n))
-    rhs[:n] = np.eye(n)
-    lu = spla.splu(K)
-    return lu.solve(rhs)[:n]
+    ix = prob.index["X"]
+    q0 = ix.start + int(np.argmax(np.abs(w[ix.start:ix.start + 4])))
+    dep = np.r_[q0, np.arange(ix.start + 7, ix.stop)]
+    free = np.setdiff1d(np.arange(prob.n_w), dep)
+    G = sp.csc_matrix(G)
+    lu = spla.splu(G[:, dep].tocsc())
+    Z = np.zeros((prob.n_w, len(free)))
+    Z[free, np.arange(len(free))] = 1.0
+    Z[dep] = -lu.solve(G[:, free].toarray())
+    return Z, lu, dep
 
 
-def slot_covariances(sol: Solution, cov: np.ndarray, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def _inverse_root(A: np.ndarray) -> np.ndarray:
+    """R (r, r) with R Rᵀ = (AᵀA)⁻¹, for a dense Jacobian A (rows, r).
+
+    The information AᵀA is formed on the scale of A's column norms (Jacobi
+    scaling: its condition number drops from ~4e5 to ~2e4 on a 30-min arc,
+    and the covariance agrees with a dense KKT solve to 1e-7 of the sigmas
+    instead of 4e-5).  An eigenvalue below 1e-14 of the largest (a direction
+    the data do not determine) is raised to that floor: its variance is
+    huge, not dropped.
+    """
+    d = np.linalg.norm(A, axis=0)
+    d[d == 0.0] = 1.0
+    As = A / d
+    lam, V = np.linalg.eigh(As.T @ As)
+    lam = np.maximum(lam, 1e-14 * max(lam.max(), 1e-300))
+    return (V / np.sqrt(lam)) / d[:, None]
+
+
+def covariance_root(sol: Solution) -> np.ndarray:
+    """S (n_w, r) with S Sᵀ the covariance of the scaled unknowns (Gauss-Newton information, constraints).
+
+    The constrained least-squares covariance (Bard 1974), the top-left block
+    of inv([[JᵀJ, Gᵀ], [G, 0]]), equals Z (Zᵀ JᵀJ Z)⁻¹ Zᵀ for any basis Z of
+    the constraints' null space; with Z from `_reduced` that is a dense
+    r x r problem instead of a sparse KKT solve with n_w right-hand sides
+    (a 1-h panels arc, n_w 2192: 8.6 s -> 1.6 s with the Jacobians; the same
+    sigmas to 2e-7, docs/design/smoother.md).
+    J is the Jacobian of the stacked residuals E (the readings' σ inside).
+    """
+    if sol.root is None:
+        prob = sol.problem
+        J = prob.jac_e(sol.w_opt, sol.p_val)
+        Z, _, _ = _reduced(prob, sol.w_opt, prob.jac_g(sol.w_opt, sol.p_val))
+        sol.root = Z @ _inverse_root(np.asarray(J @ Z))
+    return sol.root
+
+
+def covariance(sol: Solution) -> np.ndarray:
+    """Covariance (n_w, n_w) of the scaled unknowns (`covariance_root`)."""
+    S = covariance_root(sol)
+    return S @ S.T
+
+
+def slot_covariances(sol: Solution, root: np.ndarray, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """Attitude-error covariance (R, 3, 3) rad² and rate sigma (R, 3) rad/s at the reading slots.
 
-    R readings in layout order (the order of ``sol.layout.reading[reading >= 0]``).
-    The slot states' Jacobian is sparse (a slot depends on its interval's first
-    node and the parameters only), so each chunk costs nnz·n, not R·n².
+    R readings in layout order (the order of ``sol.layout.reading[reading >= 0]``);
+    ``root`` the covariance's root S (`covariance_root`), so a slot's
+    covariance is (Jₛ S)(Jₛ S)ᵀ with Jₛ its rows of the slot states' sparse
+    Jacobian (a slot depends on its interval's first node and the parameters only).
     """
     prob = sol.problem
     Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w)
@@ -777,14 +826,11 @@ def slot_covariances(sol: Solution, cov: np.ndarray, chunk: int = 1024) -> tuple
         n = len(sl)
         Jq = Jx[(sl[:, None] * 7 + np.arange(4)[None, :]).ravel()]        # xs is vec'd column-major: (7, M S)
         Jw = Jx[(sl[:, None] * 7 + 4 + np.arange(3)[None, :]).ravel()]
-        Tb = sp.block_diag(list(T[a:a + chunk]), format="csr")           # (3n, 4n)
-        Jt = Tb @ Jq                                                     # (3n, n_w) sparse
-        JtC = np.asarray((Jt @ cov))                                     # dense (3n, n_w)
-        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", JtC.reshape(n, 3, -1),
-                                         Jt.toarray().reshape(n, 3, -1))
-        JwC = np.asarray(Jw @ cov).reshape(n, 3, -1)
-        out_w[a:a + chunk] = np.sqrt(np.maximum(np.einsum("rin,rin->ri", JwC, Jw.toarray().reshape(n, 3, -1)),
-                                                0.0))
+        Jq_S = np.asarray(Jq @ root).reshape(n, 4, -1)
+        Jt_S = np.einsum("rij,rjn->rin", T[a:a + chunk], Jq_S)          # (n, 3, r)
+        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", Jt_S, Jt_S)
+        Jw_S = np.asarray(Jw @ root).reshape(n, 3, -1)
+        out_w[a:a + chunk] = np.sqrt(np.einsum("rin,rin->ri", Jw_S, Jw_S))
     return out_att, out_w
 
 
@@ -856,13 +902,45 @@ def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.n
     return hat_weights(np.atleast_1d(t_s), knots_s) @ values
 
 
+@dataclass(frozen=True)
+class Track:
+    """A trajectory to start later nodes from: states (N, 7), dipole (N, 3) A m² and offsets c (N, 3) at ``t_s``."""
+
+    t_s: np.ndarray
+    x: np.ndarray
+    m: np.ndarray
+    c: np.ndarray
+
+
+def nodes_from_track(track: Track, node_t_s: np.ndarray, arc: Arc, inertia: dyn.Inertia,
+                     max_step_s: float) -> np.ndarray:
+    """States at ``node_t_s``: each propagated by RK4 (with the track's dipole) from the track's last row before it."""
+    i = np.clip(np.searchsorted(track.t_s, node_t_s + 1e-9) - 1, 0, len(track.t_s) - 1)
+    x = track.x[i].copy()
+    t0 = track.t_s[i]
+    dt = node_t_s - t0
+    n = max(1, int(np.ceil(np.max(np.abs(dt)) / max_step_s - 1e-9)))
+    h = dt / n
+    zero = np.zeros_like(track.m[i])
+    b0, r0 = arc.env_at(t0)
+    for j in range(1, n + 1):
+        b1, r1 = arc.env_at(t0 + j * h)
+        x = dyn.rk4_step(x, h[:, None], track.m[i], b0, b1, r0, r1, zero, inertia)
+        x[:, :4] /= np.linalg.norm(x[:, :4], axis=1, keepdims=True)
+        b0, r0 = b1, r1
+    return x
+
+
 def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia: dyn.Inertia,
-                 max_step_s: float) -> Initial:
+                 max_step_s: float, track: Track | None = None) -> Initial:
     """Warm start of a new layout from a previous solution (a shorter stage or the last window).
 
-    Nodes inside the previous span take its state at the nearest slot; later
-    nodes are propagated from its last state with its last dipole.  k is kept;
-    bias and dipole knots are interpolated, and held constant beyond.
+    Nodes inside the previous span take its state at the nearest slot.  Later
+    nodes come from ``track`` when given (a filter run on from the previous
+    solution's end: `windows.filter_track`), else they are propagated from its
+    last state with its last dipole.  k is kept; bias and dipole knots are
+    interpolated inside the previous span, and beyond it taken from the track
+    or held constant.
     """
     old_t = prev.layout.node_t_s
     inside = layout.node_t_s <= old_t[-1] + 1e-9
@@ -873,12 +951,21 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
     xn[inside] = all_x[idx]
     has_dipole = prev.model.dipole != "none"
     if np.any(~inside):
-        m_end = _values_at(prev.model.dipole_knots_s, prev.m_knots, old_t[-1:])[0] if has_dipole else np.zeros(3)
-        xn[~inside] = propagate_nodes(prev.x_slots[-1, -1], old_t[-1], layout.node_t_s[~inside], arc,
-                                      m_end, inertia, max_step_s)
+        if track is not None:
+            xn[~inside] = nodes_from_track(track, layout.node_t_s[~inside], arc, inertia, max_step_s)
+        else:
+            m_end = _values_at(prev.model.dipole_knots_s, prev.m_knots, old_t[-1:])[0] if has_dipole else np.zeros(3)
+            xn[~inside] = propagate_nodes(prev.x_slots[-1, -1], old_t[-1], layout.node_t_s[~inside], arc,
+                                          m_end, inertia, max_step_s)
     c_k = _values_at(prev.model.bias_knots_s, prev.c_knots, model.bias_knots_s)
     m_k = (_values_at(prev.model.dipole_knots_s, prev.m_knots, model.dipole_knots_s) if has_dipole
            else np.zeros((len(model.dipole_knots_s), 3)))
+    if track is not None:
+        for knots, values, series in ((model.bias_knots_s, c_k, track.c), (model.dipole_knots_s, m_k, track.m)):
+            late = knots > old_t[-1] + 1e-9
+            if np.any(late) and len(values):
+                j = np.clip(np.searchsorted(track.t_s, knots[late] - 1e-9), 0, len(track.t_s) - 1)
+                values[late] = series[j]
     return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k, d_faces=prev.d_faces)
 
 
@@ -925,7 +1012,8 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     window's own arrival cost); a smoothed prior would count the overlap twice.
     Linearised at the solution: the readings from ``t_s`` on get weight zero,
     one Gauss-Newton step of the constrained problem gives the filtered mean,
-    and the top-left block of the KKT inverse its covariance (Bard 1974).
+    and the top-left block of the KKT inverse its covariance (Bard 1974),
+    both computed in the constraints' null space (`_reduced`).
     Returns the `Prior` and the covariance (14+3F, 14+3F) of z in physical units.
     """
     prob = sol.problem
@@ -937,16 +1025,17 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     _, E = prob.residual_fn(sol.w_opt, p)
     G = prob.jac_g(sol.w_opt, p)
     g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
-    H = (J.T @ J).tocsc()
-    n, m = H.shape[0], G.shape[0]
-    K = sp.bmat([[H, G.T], [G, None]], format="csc")
-    lu = spla.splu(K)
+    # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular
+    # solution of G dw = -g on the dependent unknowns, then the least-squares step along Z
+    Z, lu, dep = _reduced(prob, sol.w_opt, G)
+    dw = np.zeros(prob.n_w)
+    dw[dep] = lu.solve(-g)
+    JZ = np.asarray(J @ Z)
+    R = _inverse_root(JZ)
+    step = dw - Z @ (R @ (R.T @ (JZ.T @ (np.asarray(E).ravel() + J @ dw))))
     A = _z0_map(sol, t_s)
-    step = lu.solve(np.concatenate([-(J.T @ np.asarray(E).ravel()), -g]))[:n]
-    rhs = np.zeros((n + m, A.shape[0]))
-    rhs[:n] = A.T
-    cov = A @ lu.solve(rhs)[:n]
-    cov = 0.5 * (cov + cov.T)
+    AS = A @ (Z @ R)
+    cov = AS @ AS.T
     mean = A @ (sol.w_opt + step)
     mean[:4] /= np.linalg.norm(mean[:4])
     return Prior(mean=mean, sqrt_info=sqrt_information(cov)), cov
@@ -1106,8 +1195,9 @@ def _dipole_with_faces(sol: Solution, cov: np.ndarray, arc: Arc, t_s: np.ndarray
 
 def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> Estimate:
     """Turn a solution into an `Estimate` at every reading of the arc, with covariances."""
-    cov = covariance(sol)
-    cov_att, sig_w = slot_covariances(sol, cov)
+    root = covariance_root(sol)
+    cov = root @ root.T
+    cov_att, sig_w = slot_covariances(sol, root)
     has = sol.layout.reading >= 0
     ridx = sol.layout.reading[has]
     order = np.argsort(ridx)
@@ -1279,6 +1369,17 @@ SEED_RMS_HOPELESS = 4.0
 STAGE_CHI2 = 10.0
 
 
+def filter_settings(settings: SmootherSettings):
+    """The filter's settings with the smoother's process noise (its random walks, faces and torque)."""
+    from .settings import EkfSettings
+
+    return EkfSettings(sigma_torque_Nm=settings.sigma_torque_Nm,
+                       sigma_dipole_Am2=settings.sigma_dipole_Am2, sigma_bias_nT=settings.sigma_bias_nT,
+                       panel_normals_body=settings.panel_normals_body, sigma_panel_Am2=settings.sigma_panel_Am2,
+                       panels_sigma_dipole_Am2=settings.panels_sigma_dipole_Am2,
+                       panels_sigma_dipole_accel=settings.panels_sigma_dipole_accel)
+
+
 def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd) -> tuple[SmootherSettings, dict]:
     """Resolve ``panels = "auto"``: the faces when the filter with them explains the readings better.
 
@@ -1292,13 +1393,8 @@ def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd
     diverge), as the filter's own model bank compares them.
     """
     from . import ekf
-    from .settings import EkfSettings
 
-    es = EkfSettings(sigma_torque_Nm=settings.sigma_torque_Nm,
-                     sigma_dipole_Am2=settings.sigma_dipole_Am2, sigma_bias_nT=settings.sigma_bias_nT,
-                     panel_normals_body=settings.panel_normals_body, sigma_panel_Am2=settings.sigma_panel_Am2,
-                     panels_sigma_dipole_Am2=settings.panels_sigma_dipole_Am2,
-                     panels_sigma_dipole_accel=settings.panels_sigma_dipole_accel)
+    es = filter_settings(settings)
     t0 = time.perf_counter()
     scale = ekf.calibrate_scale(arc)[0]      # as `smoother run --method ekf`: its offsets start the blind rolls
     est = ekf.run_ekf(arc, inertia, es, scale, seed=sd, models=("walk", "panels"))

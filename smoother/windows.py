@@ -270,6 +270,60 @@ def _arrival_chi2(sol: sm.Solution, prior: sm.Prior) -> tuple[float, int]:
     return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
 
 
+def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, settings: SmootherSettings,
+                 sigma: float) -> sm.Track | None:
+    """The filter run on from the previous window's last node to ``stop_s``: the warm start of the new span.
+
+    Starts from the previous solution's state, k, offsets, dipole and faces
+    at its last node, with their covariance there (the smoothed estimate at a
+    window's end is its filtered one), and runs the filter of the same
+    process model (random walks, or the faces) over the new readings.  Its
+    posterior trajectory starts the nodes past the previous span: open-loop
+    propagation over the ~3000 s of a window's new data loses the basin, so
+    without it the span must be reached in stages (`_stage_stops`).
+    None when there are fewer than two new readings.
+    """
+    from . import ekf
+
+    t_e = float(prev.layout.node_t_s[-1])
+    part = arc.slice(t_e, stop_s)
+    if part.n < 2:
+        return None
+    fm = ekf.filter_model(sm.filter_settings(settings), "panels" if prev.model.n_faces else "walk")
+    L = fm.layout
+    A = sm._z0_map(prev, t_e)                                   # z = (q, ω, k, c, m, faces) at t_e
+    z = A @ prev.w_opt
+    AS = A @ sm.covariance_root(prev)
+    cz = AS @ AS.T
+    q, k, c, m = z[:4] / np.linalg.norm(z[:4]), float(z[7]), z[8:11], z[11:14]
+    # z -> the filter's error state: θ = T(q) dq, ω, m, ΔB = c / k (k held by the filter), faces
+    Bm = np.zeros((L.n_err, len(z)))
+    Bm[ekf.TH, 0:4] = sm._theta_map(q)
+    Bm[ekf.W, 4:7] = np.eye(3)
+    Bm[ekf.M, 11:14] = np.eye(3)
+    Bm[ekf.B, 8:11] = np.eye(3) / k
+    Bm[ekf.B, 7] = -c / k ** 2
+    if L.faces is not None:
+        Bm[L.faces, 14:] = np.eye(3 * prev.model.n_faces)
+    x0, P0 = fm.extend(np.concatenate([q, z[4:7], m, c / k]), np.zeros((ekf.N_ERR, ekf.N_ERR)))
+    covered = np.flatnonzero(np.any(Bm != 0.0, axis=1))
+    P0[np.ix_(covered, covered)] = (Bm @ cz @ Bm.T)[np.ix_(covered, covered)]
+    if L.faces is not None:
+        x0[L.nominal(L.faces)] = np.asarray(prev.d_faces, float).ravel()
+    if L.mdot is not None and prev.model.dipole != "none" and len(prev.model.dipole_knots_s) > 1:
+        tk = prev.model.dipole_knots_s
+        x0[L.nominal(L.mdot)] = (prev.m_knots[-1] - prev.m_knots[-2]) / (tk[-1] - tk[-2])
+    if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
+        x0[:7] = sm.nodes_from_track(sm.Track(np.array([t_e]), x0[None, :7], m[None], c[None] * 0.0),
+                                     part.t_s[:1], arc, inertia, settings.max_step_s)[0]
+    es = sm.filter_settings(settings)
+    hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s))
+    xf = hist.x_filt
+    if not np.all(np.isfinite(xf)):
+        return None
+    return sm.Track(t_s=part.t_s, x=xf[:, :7], m=xf[:, 7:10], c=k * xf[:, 10:13])
+
+
 def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float]:
     """Intermediate ends between what the last window solved and this window's end (doubling steps)."""
     stops, step = [], extend_s
@@ -304,30 +358,53 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
         model = _model(w, settings, dipole)
-        cur, stages = prev, []
-        for stop in _stage_stops(float(prev.layout.node_t_s[-1]), w, extend_s):
-            part = arc.slice(w.start_s, stop)
-            lay = sm.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s)
-            mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]),
-                                sm.stage_dipole(dipole, float(part.t_s[-1] - w.start_s), settings))
-            st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
-            cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia, settings.max_step_s),
-                           sigma, prior=prior, layout=lay)
-            stages.append({"stop_s": float(stop), "status": cur.status, "iterations": cur.iterations})
-        init = sm.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
-        sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
-        record["stages"] = stages
-        chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
-        a2, dof = _arrival_chi2(sol, prior)
+
+        def staged():
+            cur, stages = prev, []
+            for stop in _stage_stops(float(prev.layout.node_t_s[-1]), w, extend_s):
+                part = arc.slice(w.start_s, stop)
+                lay = sm.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s,
+                                     t_start_s=w.start_s)
+                mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]),
+                                    sm.stage_dipole(dipole, float(part.t_s[-1] - w.start_s), settings))
+                st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
+                cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia,
+                                                                       settings.max_step_s),
+                               sigma, prior=prior, layout=lay)
+                stages.append({"stop_s": float(stop), "status": cur.status, "iterations": cur.iterations})
+            init = sm.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
+            return sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout), stages
+
+        def troubles(sol):
+            chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
+            a2, dof = _arrival_chi2(sol, prior)
+            trouble = []
+            if not sol.success:
+                trouble.append(f"solver status {sol.status}")
+            if chi2r > settings.chi2_accept or (prev_chi2 is not None and chi2r > 3.0 * max(prev_chi2, 1.0)):
+                trouble.append(f"robust chi2/n jumped to {chi2r:.3g} (previous window {prev_chi2:.3g})")
+            if a2 > chi2_dist.ppf(0.999, dof):
+                trouble.append(f"start disagrees with the previous window's prediction (arrival chi2 {a2:.3g} "
+                               f"for {dof} dof)")
+            return chi2r, a2, dof, trouble
+
+        t_f = time.perf_counter()
+        track = filter_track(prev, arc, w.stop_s, inertia, settings, sigma)
+        record["filter_s"] = time.perf_counter() - t_f
+        if track is not None:
+            init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s, track=track)
+            sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+            record["warm"], record["stages"] = "filter", []
+            chi2r, a2, dof, trouble = troubles(sol)
+            if trouble:
+                record["events"].append({"t_s": w.start_s, "kind": "staged",
+                                         "detail": "; ".join(trouble) + " from the filter's warm start: "
+                                                   "the window reached in stages"})
+        if track is None or trouble:
+            sol, record["stages"] = staged()
+            record["warm"] = "stages"
+            chi2r, a2, dof, trouble = troubles(sol)
         record.update(start="warm (previous window, arrival cost)", arrival_chi2=a2, arrival_dof=dof)
-        trouble = []
-        if not sol.success:
-            trouble.append(f"solver status {sol.status}")
-        if chi2r > settings.chi2_accept or (prev_chi2 is not None and chi2r > 3.0 * max(prev_chi2, 1.0)):
-            trouble.append(f"robust chi2/n jumped to {chi2r:.3g} (previous window {prev_chi2:.3g})")
-        if a2 > chi2_dist.ppf(0.999, dof):
-            trouble.append(f"start disagrees with the previous window's prediction (arrival chi2 {a2:.3g} "
-                           f"for {dof} dof)")
         accepted = not trouble
         if trouble:
             record["events"].append({"t_s": w.start_s, "kind": "re-seed",

@@ -151,6 +151,48 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
             assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
 
 
+def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(short_case):
+    """The covariance (and the arrival cost's Gauss-Newton step) in the constraints' null space equal
+    the constrained least-squares formulas solved directly: the dense KKT system [[JᵀJ, Gᵀ], [G, 0]]."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 400.0)
+    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
+    layout = _layout(arc, truth, settings)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
+    assert model.torque
+    sol = sm.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
+                   _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    prob = sol.problem
+
+    def kkt(p, rhs_top, rhs_bottom):
+        J, G = prob.jac_e(sol.w_opt, p).toarray(), prob.jac_g(sol.w_opt, p).toarray()
+        n, m = J.shape[1], G.shape[0]
+        K = np.block([[J.T @ J, G.T], [G, np.zeros((m, m))]])
+        return np.linalg.solve(K, np.vstack([rhs_top, rhs_bottom]))[:n], J
+
+    n = prob.n_w
+    ref, _ = kkt(sol.p_val, np.eye(n), np.zeros((prob.n_g, n)))
+    d = np.sqrt(np.diag(ref))
+    assert np.max(np.abs(sm.covariance(sol) - ref) / np.outer(d, d)) < 1e-6
+    # the arrival cost at 200 s: the readings from there on weigh nothing; one constrained GN step
+    t_s = 200.0
+    p = sol.p_val.copy()
+    p[sm._p_slice(prob, "w")][(layout.slot_t_s >= t_s - 1e-9).ravel()] = 0.0
+    _, E = prob.residual_fn(sol.w_opt, p)
+    g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
+    J = prob.jac_e(sol.w_opt, p).toarray()
+    step, _ = kkt(p, -(J.T @ np.asarray(E).ravel())[:, None], -g[:, None])
+    A = sm._z0_map(sol, t_s)
+    cov_ref, _ = kkt(p, A.T, np.zeros((prob.n_g, A.shape[0])))
+    cov_ref = A @ cov_ref
+    prior, cov = sm.arrival_prior(sol, t_s)
+    dz = np.sqrt(np.diag(cov_ref))
+    assert np.max(np.abs(cov - cov_ref) / np.outer(dz, dz)) < 1e-6
+    mean = A @ (sol.w_opt + step[:, 0])
+    mean[:4] /= np.linalg.norm(mean[:4])
+    assert np.max(np.abs(prior.mean - mean) / dz) < 1e-6
+
+
 def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
     case, arc, truth = short_case
     settings = dataclasses.replace(SmootherSettings(), dipole="constant")

@@ -129,6 +129,39 @@ def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min, panels):
     assert np.max(att.error_angle_rad(last.q[core], eb.q[idx]) / eb.sigma_att_rad[idx]) < 0.1
 
 
+@pytest.mark.parametrize("panels", ["off", "on"], ids=["walk", "with-panel-faces"])
+def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_next(arc_20min, panels):
+    """`filter_track`: the filter from the last node with the solution's covariance follows the truth over
+    the next window's new readings, and the next window's solve from it lands in a few iterations."""
+    case, arc, truth = arc_20min
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    settings = sm.with_step_for(SmootherSettings(dipole="constant", bias="constant", panels=panels),
+                                np.hstack([truth.q, truth.omega_body_rad_s]))
+    plan = wn.plan(arc.t_s, WindowSettings(length_s=600.0, overlap_s=300.0), INTERVAL_S)
+    w0, w1 = plan[0], plan[1]
+    sub = arc.slice(w0.start_s, w0.stop_s)
+    layout, model = wn._layout(sub, w0, settings), wn._model(w0, settings, "constant")
+    sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0, layout=layout)
+    track = wn.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0)
+    t_e = sol.layout.node_t_s[-1]
+    assert track.t_s[0] == pytest.approx(t_e) and track.t_s[-1] == pytest.approx(w1.stop_s)
+    # it starts where the solution ends, with its covariance: within the solution's sigma there (after the
+    # first update), and follows the truth within three of them (the faces are barely seen in 10 min: ~1 deg)
+    sig_end = np.sqrt(np.trace(sm.to_estimate(sol, sub, 1.0, "smoother", {}).cov_att_rad2[-1]))
+    assert att.error_angle_rad(track.x[0, :4], sol.x_nodes[-1, :4]) < sig_end
+    idx = np.searchsorted(truth.t_s, track.t_s - 1e-6)
+    err = att.error_angle_rad(track.x[:, :4], truth.q[idx])
+    assert np.max(err) < 3.0 * sig_end, (np.degrees(np.max(err)), np.degrees(sig_end))
+    bias_err = np.abs(track.c / sol.k - np.array([-12463.0, -9492.0, -10948.0]))
+    assert np.max(bias_err) < 60.0, np.max(bias_err, axis=0)     # the filter lets it walk (5 nT/√s)
+    sub1 = arc.slice(w1.start_s, w1.stop_s)
+    lay1, mod1 = wn._layout(sub1, w1, settings), wn._model(w1, settings, "constant")
+    prior, _ = sm.arrival_prior(sol, w1.start_s)
+    init = sm.initial_from(sol, lay1, mod1, arc, inertia, settings.max_step_s, track=track)
+    sol1 = sm.solve(sub1, inertia, settings, mod1, init, 1.0, prior=prior, layout=lay1)
+    assert sol1.success and sol1.iterations <= 15, (sol1.status, sol1.iterations)
+
+
 def test_a_smoothed_prior_would_be_overconfident(arc_20min):
     """The arrival cost is the filtered estimate: looser than the previous window's smoothed one."""
     case, arc, truth = arc_20min
