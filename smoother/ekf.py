@@ -448,6 +448,87 @@ def _filter_inputs(arc: Arc, model: "FilterModel", grid: "StepGrid", sigma_meas:
             np.eye(L.n_err))
 
 
+#: Grid steps per call of the accumulated filter (`_filter_chunk`): one CasADi call runs this many.
+FILTER_CHUNK = 256
+
+
+@lru_cache(maxsize=16)
+def _filter_chunk(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: int) -> ca.Function:
+    """``FILTER_CHUNK`` grid steps of the filter as one CasADi call: predict over each step, then update
+    with the step's reading when it has one (``flag``), with the gate and the Joseph form of
+    `filter_forward`'s arithmetic.  Accumulated (x, P, rejected run); per step also the prediction,
+    its transition, the innovation, its variance, NIS and whether the reading was used."""
+    fn = _ekf_functions_cached(j_flat, normals_flat, layout)
+    n = layout.n_err
+    X = ca.MX
+    x, P, rej = X.sym("x", n + 1), X.sym("P", n, n), X.sym("rej")
+    h, b0, b1, r0, r1 = X.sym("h"), X.sym("b0", 3), X.sym("b1", 3), X.sym("r0", 3), X.sym("r1", 3)
+    sun, lit, bg, sel, y, flag = (X.sym("sun", 3), X.sym("lit"), X.sym("bg", 3), X.sym("sel", 3),
+                                  X.sym("y"), X.sym("flag"))
+    k, R, var_tau, d_rate, var_f, gate2, tau_f = (X.sym("k"), X.sym("R"), X.sym("var_tau"),
+                                                  X.sym("d_rate", n), X.sym("var_f"), X.sym("gate2"),
+                                                  X.sym("tau_f"))
+    decay = ca.exp(-h / tau_f)
+    xn, phi, gam = fn.predict(x, h, b0, b1, r0, r1, sun, lit, decay)
+    dh = d_rate * h
+    Q = (var_tau / ca.fmax(h, 1e-300)) * ca.mtimes(gam, gam.T) + 0.5 * (ca.mtimes(phi * ca.repmat(dh.T, n, 1), phi.T)
+                                                                       + ca.diag(dh))
+    if layout.field is not None:
+        f = layout.field
+        E = ca.DM.zeros(n, n)
+        E[f, f] = ca.DM.eye(3)
+        Q = Q + E * var_f * (1.0 - decay * decay)
+    Pp = ca.mtimes([phi, P, phi.T]) + Q
+    Pp = 0.5 * (Pp + Pp.T)
+    hx, H = fn.measure(xn, bg, sel, k)
+    nu = y - hx
+    PH = ca.mtimes(Pp, H.T)
+    S = ca.mtimes(H, PH) + R
+    d2 = nu * nu / S
+    use = flag * ca.logic_or(d2 <= gate2, rej >= GATE_MAX_CONSECUTIVE)
+    K = PH / S
+    dx = K * (nu * use)
+    th = dx[TH]
+    ang = ca.norm_2(th)
+    sinc = ca.if_else(ang > 1e-8, ca.sin(0.5 * ang) / ca.fmax(ang, 1e-300), 0.5 - ang * ang / 48.0)
+    q_new = att.multiply(ca.vertcat(sinc * th, ca.cos(0.5 * ang)), xn[0:4])
+    x_new = ca.vertcat(q_new / ca.norm_2(q_new), xn[4:] + dx[3:])
+    # the Joseph form (I - K H) P (I - K H)ᵀ + R K Kᵀ, expanded: P - K (PH)ᵀ - PH Kᵀ + S K Kᵀ (S = H P Hᵀ + R)
+    KPH = ca.mtimes(K, PH.T)
+    Pn = Pp - KPH - KPH.T + S * ca.mtimes(K, K.T)
+    P_new = ca.if_else(use, 0.5 * (Pn + Pn.T), Pp)
+    rej_new = ca.if_else(flag, ca.if_else(use, 0.0, rej + 1.0), rej)
+    step = ca.Function("ekf_step", [x, P, rej, h, b0, b1, r0, r1, sun, lit, bg, sel, y, flag, k, R, var_tau, d_rate,
+                                    var_f, gate2, tau_f],
+                       [ca.densify(v) for v in (x_new, P_new, rej_new, xn, Pp, phi, nu, S, d2, use)])
+    return step.mapaccum("ekf_chunk", n_chunk, 3)
+
+
+@lru_cache(maxsize=16)
+def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: int):
+    """`_filter_chunk` bound once to its own Fortran-ordered numpy arrays: (evaluate, inputs, outputs).
+
+    Evaluated through a CasADi FunctionBuffer (no conversion of the three n x n
+    matrices per step, which cost more than the evaluation).  One buffer per
+    chunk function, bound once and refilled by each call: a second buffer of the
+    same function read the first one's inputs (measured with casadi 3.8.2), and
+    `filter_forward` is not re-entrant anyway.
+    """
+    chunk = _filter_chunk(j_flat, normals_flat, layout, n_chunk)
+    n, N = layout.n_err, n_chunk
+    rows_in = [n + 1, n, 1, 1, 3, 3, 3, 3, 3, 1, 3, 3, 1, 1, 1, 1, 1, n, 1, 1, 1]
+    args = [np.zeros((n + 1, 1), order="F"), np.zeros((n, n), order="F"), np.zeros((1, 1), order="F")]
+    args += [np.zeros((r, N), order="F") for r in rows_in[3:]]
+    shapes = [(n + 1, N), (n, n * N), (1, N), (n + 1, N), (n, n * N), (n, n * N)] + [(1, N)] * 4
+    res = [np.zeros(sh, order="F") for sh in shapes]
+    buf, trigger = chunk.buffer()
+    for i, v in enumerate(args):           # a Fortran-ordered array's transpose is C-contiguous: same memory
+        buf.set_arg(i, memoryview(v.T))
+    for i, v in enumerate(res):
+        buf.set_res(i, memoryview(v.T))
+    return trigger, args, res, buf
+
+
 def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0: np.ndarray, P0: np.ndarray,
                    sigma_meas: float, grid: StepGrid, start: int = 0, stop: int | None = None,
                    progress=None) -> FilterHistory:
@@ -456,66 +537,97 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     ``x0``, ``P0`` the state at reading ``start`` before its update when ``start == 0``,
     else the posterior at reading ``start − 1`` (so a history can be continued from its
     last row: ``filter_forward(..., h.x_filt[-1], h.P_filt[-1], start=stop_before)``).
+    The grid steps run in calls of `FILTER_CHUNK` (`_filter_chunk`); a step without a
+    reading only predicts.  A diverged filter's history is NaN from the reading it diverged at.
     """
-    fn = ekf_functions(inertia, model.normals, model.layout)
-    predict, measure = fn.predict, fn.measure
     stop = arc.n if stop is None else stop
-    n = stop - start
+    n_read = stop - start
     L, n_err, y, onehot, bg, tg, b, r, sun, lit, at, R, var_tau, d_rate, var_f, gate2, eye = \
         _filter_inputs(arc, model, grid, sigma_meas)
-
     hist = FilterHistory(
-        x_pred=np.empty((n, len(x0))), P_pred=np.empty((n, n_err, n_err)), x_filt=np.empty((n, len(x0))),
-        P_filt=np.empty((n, n_err, n_err)), Phi=np.empty((n, n_err, n_err)), innovation=np.empty(n),
-        innovation_var=np.empty(n), nis=np.empty(n), used=np.zeros(n, dtype=bool))
-    x, P = np.array(x0, dtype=float), np.array(P0, dtype=float)
-    rejected_run = 0
+        x_pred=np.empty((n_read, len(x0))), P_pred=np.empty((n_read, n_err, n_err)),
+        x_filt=np.empty((n_read, len(x0))), P_filt=np.empty((n_read, n_err, n_err)),
+        Phi=np.empty((n_read, n_err, n_err)), innovation=np.empty(n_read), innovation_var=np.empty(n_read),
+        nis=np.empty(n_read), used=np.zeros(n_read, dtype=bool))
+    if n_read <= 0:
+        return hist
+    # the steps: from boundary j0 (reading start's, or the one after reading start-1's) to reading stop-1's;
+    # the first step of a fresh start has length zero (an update only)
+    j0 = at[start] if start == 0 else at[start - 1] + 1
+    j1 = at[stop - 1]
+    steps = np.arange(j0, j1 + 1)
+    prev_b = np.maximum(steps - 1, 0)
+    hs = np.where(steps > 0, tg[steps] - tg[prev_b], 0.0)
+    if start == 0:
+        hs[0] = 0.0
+    hs = np.maximum(hs, 0.0)
+    reading_at = np.full(len(tg), -1)
+    reading_at[at] = np.arange(len(at))
+    ridx = reading_at[steps]
+    flag = ((ridx >= start) & (ridx < stop)).astype(float)
+    ri = np.clip(ridx, 0, len(y) - 1)
+    fields = {"h": hs, "b0": b[prev_b], "b1": b[steps], "r0": r[prev_b], "r1": r[steps], "sun": sun[prev_b],
+              "lit": lit[prev_b], "bg": bg[ri], "sel": onehot[ri], "y": y[ri], "flag": flag}
+    N = FILTER_CHUNK
+    trigger, args, res, _ = _chunk_buffer(tuple(np.asarray(inertia.J, dtype=float).ravel()),
+                                       tuple(np.asarray(model.normals).ravel()), L, N)
+    names = ("h", "b0", "b1", "r0", "r1", "sun", "lit", "bg", "sel", "y", "flag")
+    args[0][:, 0] = x0
+    args[1][:] = P0
+    args[2][:] = 0.0
+    for v, c in zip(args[14:], (k, R, var_tau, None, var_f, gate2, model.field_tau_s)):
+        v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
+    xs_f, Ps_f, xs_p, Ps_p, phis, nus, Ss, d2s, uses = [], [], [], [], [], [], [], [], []
+    n_steps = len(steps)
 
-    for i in range(start, stop):
-        Phi_tot = eye
-        if i > 0 and (i > start or start > 0):
-            for j in range(at[i - 1], at[i]):
-                h = tg[j + 1] - tg[j]
-                if h <= 0:
-                    continue
-                decay = math.exp(-h / model.field_tau_s)
-                xn, phi, gam = predict(x, h, b[j], b[j + 1], r[j], r[j + 1], sun[j], lit[j], decay)
-                phi, gam = phi.full(), gam.full()
-                D = np.diag(d_rate * h)
-                Q = (var_tau / h) * (gam @ gam.T) + 0.5 * (phi @ D @ phi.T + D)
-                if var_f:
-                    Q[L.field, L.field] += np.eye(3) * var_f * (1.0 - decay * decay)
-                P = phi @ P @ phi.T + Q
-                P = 0.5 * (P + P.T)
-                x = xn.full().ravel()
-                Phi_tot = phi @ Phi_tot
-        row = i - start
-        hist.x_pred[row], hist.P_pred[row], hist.Phi[row] = x, P, Phi_tot
+    def blocks(v, m):                                      # (n, n N) -> (m, n, n)
+        return v.reshape(n_err, n_err, N, order="F")[:, :, :m].transpose(2, 0, 1).copy()
 
-        hx, Hx = measure(x, bg[i], onehot[i], k)
-        H = Hx.full().ravel()
-        nu = y[i] - float(hx)
-        PH = P @ H
-        S = float(H @ PH) + R
-        d2 = nu * nu / S
-        hist.innovation[row], hist.innovation_var[row], hist.nis[row] = nu, S, d2
-        if d2 <= gate2 or rejected_run >= GATE_MAX_CONSECUTIVE:
-            K = PH / S
-            x = inject(x, K * nu)
-            IKH = eye - np.outer(K, H)
-            P = IKH @ P @ IKH.T + R * np.outer(K, K)   # Joseph form: stays symmetric positive
-            P = 0.5 * (P + P.T)
-            hist.used[row] = True
-            rejected_run = 0
+    for c0 in range(0, n_steps, FILTER_CHUNK):
+        sl = slice(c0, min(c0 + FILTER_CHUNK, n_steps))
+        m = sl.stop - sl.start
+        for v, nm in zip(args[3:3 + len(names)], names):
+            f = fields[nm][sl]
+            v[:, :m] = f.T if f.ndim == 2 else f[None, :]
+            # padding: zero-length steps without a reading (the state passes unchanged)
+            v[:, m:] = v[:, m - 1:m] if nm in ("b0", "b1", "r0", "r1", "sun", "bg", "sel") else 0.0
+        trigger()
+        xa, Pa, ra, xp, Pp, ph, nu, S, d2, use = res
+        xs_f.append(xa[:, :m].T.copy()), Ps_f.append(blocks(Pa, m))
+        xs_p.append(xp[:, :m].T.copy()), Ps_p.append(blocks(Pp, m)), phis.append(blocks(ph, m))
+        nus.append(nu[0, :m].copy()), Ss.append(S[0, :m].copy()), d2s.append(d2[0, :m].copy())
+        uses.append(use[0, :m].copy())
+        args[0][:, 0] = xa[:, m - 1]
+        args[1][:] = Pa[:, n_err * (m - 1):n_err * m]
+        args[2][0, 0] = ra[0, m - 1]
+        if progress is not None:
+            progress("ekf", start + int(np.sum(flag[:sl.stop])), arc.n)
+    xf, Pf, xp, Pp, ph = (np.concatenate(v) for v in (xs_f, Ps_f, xs_p, Ps_p, phis))
+    nu, S, d2, use = (np.concatenate(v) for v in (nus, Ss, d2s, uses))
+    rows = np.flatnonzero(flag > 0)                        # the steps that end on readings start .. stop-1
+    hist.x_pred[:], hist.P_pred[:] = xp[rows], Pp[rows]
+    hist.x_filt[:], hist.P_filt[:] = xf[rows], Pf[rows]
+    hist.innovation[:], hist.innovation_var[:], hist.nis[:] = nu[rows], S[rows], d2[rows]
+    hist.used[:] = use[rows] > 0.5
+    # the transition from reading i-1 to i: the product of its steps' (one step, unless a gap)
+    first = 0
+    for row, j in enumerate(rows):
+        if row == 0 and start == 0:
+            hist.Phi[row] = eye
+        elif j == first:
+            hist.Phi[row] = ph[j]
         else:
-            rejected_run += 1
-        hist.x_filt[row], hist.P_filt[row] = x, P
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):   # diverged: the rest is NaN
-            for f in ("x_pred", "P_pred", "x_filt", "P_filt", "Phi", "innovation", "innovation_var", "nis"):
-                getattr(hist, f)[row:] = np.nan
-            break
-        if progress is not None and (i % 500 == 0 or i == stop - 1):
-            progress("ekf", i + 1, arc.n)
+            T = ph[first]
+            for jj in range(first + 1, j + 1):
+                T = ph[jj] @ T
+            hist.Phi[row] = T
+        first = j + 1
+    bad = ~(np.all(np.isfinite(hist.x_filt), axis=1) & np.all(np.isfinite(hist.P_filt), axis=(1, 2)))
+    if bad.any():                                          # diverged: the rest is NaN
+        i = int(np.argmax(bad))
+        for f in ("x_pred", "P_pred", "x_filt", "P_filt", "Phi", "innovation", "innovation_var", "nis"):
+            getattr(hist, f)[i:] = np.nan
+        hist.used[i:] = False
     return hist
 
 
