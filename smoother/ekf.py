@@ -609,19 +609,16 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     hist.x_filt[:], hist.P_filt[:] = xf[rows], Pf[rows]
     hist.innovation[:], hist.innovation_var[:], hist.nis[:] = nu[rows], S[rows], d2[rows]
     hist.used[:] = use[rows] > 0.5
-    # the transition from reading i-1 to i: the product of its steps' (one step, unless a gap)
-    first = 0
-    for row, j in enumerate(rows):
-        if row == 0 and start == 0:
-            hist.Phi[row] = eye
-        elif j == first:
-            hist.Phi[row] = ph[j]
-        else:
-            T = ph[first]
-            for jj in range(first + 1, j + 1):
-                T = ph[jj] @ T
-            hist.Phi[row] = T
-        first = j + 1
+    # the transition from reading i-1 to i: its step's, or the product of its steps' across a gap
+    firsts = np.concatenate([[0], rows[:-1] + 1])
+    hist.Phi[:] = ph[rows]
+    for row in np.flatnonzero(rows > firsts):
+        T = ph[firsts[row]]
+        for jj in range(firsts[row] + 1, rows[row] + 1):
+            T = ph[jj] @ T
+        hist.Phi[row] = T
+    if start == 0:
+        hist.Phi[0] = eye
     bad = ~(np.all(np.isfinite(hist.x_filt), axis=1) & np.all(np.isfinite(hist.P_filt), axis=(1, 2)))
     if bad.any():                                          # diverged: the rest is NaN
         i = int(np.argmax(bad))

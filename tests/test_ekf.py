@@ -313,6 +313,26 @@ def test_the_batched_bank_is_the_single_filter_member_by_member(clean_run):
         assert log_likelihood(bank[j]) == pytest.approx(log_likelihood(one), abs=1e-6)
 
 
+def test_the_chunked_filter_is_the_step_by_step_bank_across_a_gap_with_faces_and_field(clean_run):
+    """`filter_forward` (chunks of grid steps in one CasADi call) against `filter_bank` (a Python loop per
+    reading and step) with a 40-s gap, the faces and the field-error state: the same history and transitions."""
+    sim, arc, _, _ = clean_run
+    keep = np.ones(arc.n, dtype=bool)
+    keep[300:340] = False
+    arc = arc.mask(keep)
+    s = EkfSettings(panel_normals_body=((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)), field_error_nT=20.0)
+    model = filter_model(s, "panels")
+    grid = step_grid(arc, s.max_step_s)
+    x0, P0 = model.extend(np.concatenate([sim.q[0], sim.omega_body_rad_s[0], np.zeros(3), sim.bias_nT[0]]),
+                          np.diag(np.repeat([0.05 ** 2, 1e-6, 1e-4, 100.0 ** 2], 3)))
+    one = filter_forward(arc, INERTIA, model, K_TRUE, x0, P0, arc.sigma, grid, 0, 600)
+    bank = filter_bank(arc, INERTIA, model, K_TRUE, x0[None], P0[None], arc.sigma, grid, 600)[0]
+    assert np.allclose(one.x_filt, bank.x_filt, atol=1e-9)
+    assert np.allclose(one.P_filt, bank.P_filt, rtol=1e-8, atol=1e-14)
+    assert np.allclose(one.Phi, bank.Phi, rtol=1e-8, atol=1e-12)
+    assert np.array_equal(one.used, bank.used)
+
+
 def test_a_continued_history_is_the_uninterrupted_one(clean_run):
     sim, arc, _, _ = clean_run
     s = EkfSettings()
