@@ -231,9 +231,12 @@ class _Problem:
     def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix:
         sym = self.symbols
         if name not in self._lazy:
-            expr = {"e": sym["E"], "g": sym["g_core"], "xs": ca.vec(sym["xs"])}[name]
-            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["wfull"], sym["p"]],
-                                           [ca.jacobian(expr, sym["wfull"])])
+            if name == "e" and "J_E" in sym:           # the Gauss-Newton Hessian's Jacobian, already derived
+                jac = sym["J_E"]
+            else:
+                expr = {"e": sym["E"], "g": sym["g_core"], "xs": ca.vec(sym["xs"])}[name]
+                jac = ca.jacobian(expr, sym["wfull"])
+            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["wfull"], sym["p"]], [jac])
         if "expand" not in self._lazy:
             self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
                                                [ca.jacobian(sym["wfull_of_w"], sym["w"])])
@@ -513,7 +516,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
         symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "g_core": g_core,
-                 "xs": xs},
+                 "xs": xs, **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
@@ -538,6 +541,31 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
                                settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals)
     return _SOLVERS[key]
+
+
+def release_problems(keep=()) -> int:
+    """Drop the built problems except those in ``keep`` and hand the freed memory back to the system.
+
+    A long windowed run needs only its window's shape once the first window is
+    found; the continuation's shapes would otherwise stay cached all day.  Freed
+    CasADi/IPOPT memory stays in the C heap until ``malloc_trim`` (glibc; a 1-h
+    run measured 676 -> 676 MiB after dropping its six problems, 211 MiB after
+    the trim).  Returns the number of problems dropped.
+    """
+    import gc
+
+    ids = {id(p) for p in keep}
+    drop = [key for key, prob in _SOLVERS.items() if id(prob) not in ids]
+    for key in drop:
+        del _SOLVERS[key]
+    gc.collect()
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):        # not glibc: the memory is reused by the process instead
+        pass
+    return len(drop)
 
 
 #: Components of the arrival-cost vector z0 (physical units): state, k, offsets k·ΔB, dipole.

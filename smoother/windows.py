@@ -16,11 +16,9 @@ before.  Per segment:
    disagrees with the prediction (arrival-cost residual beyond its chi-square
    99.9 % point) is re-seeded by the DE search; every such event is recorded.
 
-Stitching: each window contributes the readings from its own start to the
-next window's start (the later window knows all the earlier one knew in the
-overlap, through its arrival cost, and more: the data past the earlier one's
-end); at each seam the two windows' attitudes at the reading nearest the
-seam are compared (``seam_jump_deg`` against the 1-sigma
+Stitching: each window contributes the readings between the midpoints of its
+overlaps with its neighbours; at each seam the two windows' attitudes at the
+reading nearest the seam are compared (``seam_jump_deg`` against the 1-sigma
 there).  k, ΔB and the dipole are joined into time series (the last window's
 k, which holds the whole segment's information through the arrival costs,
 is the segment's k).
@@ -93,7 +91,7 @@ def plan(t_s: np.ndarray, ws: WindowSettings, interval_s: float) -> list[Window]
         n = 1 if span <= ws.length_s + ws.overlap_s else int(np.ceil((span - ws.length_s) / step - 1e-9)) + 1
         starts = [s0 + i * step for i in range(n)]
         stops = [min(a + ws.length_s, s1) if i < n - 1 else s1 for i, a in enumerate(starts)]
-        seams = [starts[i + 1] for i in range(n - 1)]
+        seams = [(starts[i + 1] + stops[i]) / 2 for i in range(n - 1)]
         for i in range(n):
             length = stops[i] - starts[i]
             m = max(1, int(np.ceil(length / interval_s - 1e-9)))
@@ -538,6 +536,9 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         absorb(r)
         prev_sol = sol if r.accepted else None
         r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
+        # only the carried solution's problem is needed from here (the next window has its shape, or one
+        # more); a re-seed or a staged fallback builds what it needs again
+        sm.release_problems(keep=[prev_sol.problem] if prev_sol is not None else [])
     bar.close()
     est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
                   t_all, len(done))
