@@ -741,7 +741,8 @@ def _fig_errors(ctx: _Context) -> None:
           f"initial fall. Convergence time: the first time after which the error stays below {CONVERGED_DEG:g}°.")
 
 
-_EVENT_STYLE = {"re-seed": ("tab:red", "--"), "rejected": ("black", "-"), "new segment": ("0.5", ":")}
+_EVENT_STYLE = {"re-seed": ("tab:red", "--"), "rejected": ("black", "-"), "new segment": ("0.5", ":"),
+                "staged": ("tab:orange", ":")}
 
 
 def _fig_windows(ctx: _Context) -> None:

@@ -379,6 +379,13 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
     return d[np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)]
 
 
+#: IPOPT's convergence tolerance (its scaled NLP error).  1e-8 until 2026-12-16: the last iterations only
+#: polished the dual infeasibility (a window's objective is final to 8 digits from the 4th of 10, the steps
+#: after 1e-6 are below 1e-6 of a prior sigma); 1e-6 gives the same 6-h windowed result to 2e-9 deg and the
+#: same 1-h solution to 1e-9, 10-25 % faster (docs/design/smoother.md).
+IPOPT_TOL = 1e-6
+
+
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
            settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
            normals: tuple = ()) -> _Problem:
@@ -486,7 +493,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     g = ca.vertcat(g_core, g_lift)
     nlp = {"x": wfull, "p": pvec, "f": f, "g": g}
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
-            "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
+            "ipopt.tol": IPOPT_TOL, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
             "ipopt.linear_solver": "mumps", "error_on_fail": False}
     if settings.hessian == "gauss-newton":
         J = ca.jacobian(E, wfull)

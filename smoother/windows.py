@@ -536,9 +536,12 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         absorb(r)
         prev_sol = sol if r.accepted else None
         r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
-        # only the carried solution's problem is needed from here (the next window has its shape, or one
-        # more); a re-seed or a staged fallback builds what it needs again
-        sm.release_problems(keep=[prev_sol.problem] if prev_sol is not None else [])
+        if str(r.record.get("start", "")).startswith("DE seed"):
+            # the search's continuation shapes are not needed again (a later re-seed builds what it needs):
+            # only the carried solution's problem stays.  Once per fresh start, not per window: the trim
+            # that hands the memory back costs ~3 s (measured: 6 h in 128 s released after every window,
+            # 110 s without)
+            sm.release_problems(keep=[prev_sol.problem] if prev_sol is not None else [])
     bar.close()
     est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
                   t_all, len(done))
