@@ -8,8 +8,10 @@ before.  Per segment:
 
 1. the first window is found with no initial guess (`smoother.find_solution`:
    DE seed, continuation, acceptance), then re-solved on the window grid;
-2. each next window is warm-started from the last (`smoother.initial_from`)
-   and carries the *filtered* arrival cost of the last at its start
+2. each next window is warm-started from the last (`smoother.initial_from`;
+   its new span from the filter run on from the last window's end,
+   `filter_track`, or in stages when that start fails) and carries the
+   *filtered* arrival cost of the last at its start
    (`smoother.arrival_prior`: the information of the readings before the
    start only, so the overlap is not counted twice);
 3. a window whose solve fails, whose robust chi-square jumps, or whose start
