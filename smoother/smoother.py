@@ -840,7 +840,7 @@ def covariance(sol: Solution) -> np.ndarray:
     return S @ S.T
 
 
-def slot_covariances(sol: Solution, root: np.ndarray, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Attitude-error covariance (R, 3, 3) rad² and rate sigma (R, 3) rad/s at the reading slots.
 
     R readings in layout order (the order of ``sol.layout.reading[reading >= 0]``);
@@ -849,23 +849,27 @@ def slot_covariances(sol: Solution, root: np.ndarray, chunk: int = 1024) -> tupl
     Jacobian (a slot depends on its interval's first node and the parameters only).
     """
     prob = sol.problem
-    Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w)
+    Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w); xs is vec'd column-major: (7, M S)
     M, S = sol.layout.M, sol.layout.S
-    slots = np.nonzero((sol.layout.reading >= 0).ravel())[0]
+    has = (sol.layout.reading >= 0)
     xs = sol.x_slots.reshape(M * S, 7)
-    out_att = np.empty((len(slots), 3, 3))
-    out_w = np.empty((len(slots), 3))
-    T = _theta_map(xs[slots, :4])                                        # (R, 3, 4)
-    for a in range(0, len(slots), chunk):
-        sl = slots[a:a + chunk]
+    out_att = np.empty((int(has.sum()), 3, 3))
+    out_w = np.empty((int(has.sum()), 3))
+    o = 0
+    # interval by interval: its slots depend on the same few unknowns (its first node, its copies of the
+    # parameters' knots, the faces), so each is one dense product with those rows of the root (BLAS)
+    for m in range(M):
+        sl = m * S + np.flatnonzero(has[m])
         n = len(sl)
-        Jq = Jx[(sl[:, None] * 7 + np.arange(4)[None, :]).ravel()]        # xs is vec'd column-major: (7, M S)
-        Jw = Jx[(sl[:, None] * 7 + 4 + np.arange(3)[None, :]).ravel()]
-        Jq_S = np.asarray(Jq @ root).reshape(n, 4, -1)
-        Jt_S = np.einsum("rij,rjn->rin", T[a:a + chunk], Jq_S)          # (n, 3, r)
-        out_att[a:a + chunk] = np.einsum("rin,rjn->rij", Jt_S, Jt_S)
-        Jw_S = np.asarray(Jw @ root).reshape(n, 3, -1)
-        out_w[a:a + chunk] = np.sqrt(np.einsum("rin,rin->ri", Jw_S, Jw_S))
+        if n == 0:
+            continue
+        sub = Jx[(sl[:, None] * 7 + np.arange(7)[None, :]).ravel()]
+        cols = np.unique(sub.indices)
+        JS = (sub[:, cols].toarray() @ root[cols]).reshape(n, 7, -1)       # (n, 7, r)
+        Jt_S = np.einsum("rij,rjn->rin", _theta_map(xs[sl, :4]), JS[:, :4])
+        out_att[o:o + n] = np.einsum("rin,rjn->rij", Jt_S, Jt_S)
+        out_w[o:o + n] = np.sqrt(np.einsum("rin,rin->ri", JS[:, 4:], JS[:, 4:]))
+        o += n
     return out_att, out_w
 
 
