@@ -233,6 +233,9 @@ class _Problem:
         if name not in self._lazy:
             if name == "e" and "J_E" in sym:           # the Gauss-Newton Hessian's Jacobian, already derived
                 jac = sym["J_E"]
+            elif name == "g":                          # the solver's own constraint Jacobian (its first rows)
+                _, jac_all = self.solver.get_function("nlp_jac_g")(sym["wfull"], sym["p"])
+                jac = jac_all[:self.n_g, :]
             else:
                 expr = {"e": sym["E"], "g": sym["g_core"], "xs": ca.vec(sym["xs"])}[name]
                 jac = ca.jacobian(expr, sym["wfull"])
