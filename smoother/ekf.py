@@ -460,14 +460,12 @@ def _filter_chunk(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
     its transition, the innovation, its variance, NIS and whether the reading was used."""
     fn = _ekf_functions_cached(j_flat, normals_flat, layout)
     n = layout.n_err
-    X = ca.MX
-    x, P, rej = X.sym("x", n + 1), X.sym("P", n, n), X.sym("rej")
-    h, b0, b1, r0, r1 = X.sym("h"), X.sym("b0", 3), X.sym("b1", 3), X.sym("r0", 3), X.sym("r1", 3)
-    sun, lit, bg, sel, y, flag = (X.sym("sun", 3), X.sym("lit"), X.sym("bg", 3), X.sym("sel", 3),
-                                  X.sym("y"), X.sym("flag"))
-    k, R, var_tau, d_rate, var_f, gate2, tau_f = (X.sym("k"), X.sym("R"), X.sym("var_tau"),
-                                                  X.sym("d_rate", n), X.sym("var_f"), X.sym("gate2"),
-                                                  X.sym("tau_f"))
+    sym = ca.MX.sym
+    x, P, rej = sym("x", n + 1), sym("P", n, n), sym("rej")
+    h, b0, b1, r0, r1 = sym("h"), sym("b0", 3), sym("b1", 3), sym("r0", 3), sym("r1", 3)
+    sun, lit, bg, sel, y, flag = sym("sun", 3), sym("lit"), sym("bg", 3), sym("sel", 3), sym("y"), sym("flag")
+    k, R, var_tau, d_rate, var_f, gate2, tau_f = (sym("k"), sym("R"), sym("var_tau"), sym("d_rate", n),
+                                                  sym("var_f"), sym("gate2"), sym("tau_f"))
     decay = ca.exp(-h / tau_f)
     xn, phi, gam = fn.predict(x, h, b0, b1, r0, r1, sun, lit, decay)
     dh = d_rate * h
@@ -506,13 +504,13 @@ def _filter_chunk(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
 
 @lru_cache(maxsize=16)
 def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: int):
-    """`_filter_chunk` bound once to its own Fortran-ordered numpy arrays: (evaluate, inputs, outputs).
+    """`_filter_chunk` bound once to its own Fortran-ordered numpy arrays: (evaluate, inputs, outputs, buffer).
 
     Evaluated through a CasADi FunctionBuffer (no conversion of the three n x n
     matrices per step, which cost more than the evaluation).  One buffer per
     chunk function, bound once and refilled by each call: a second buffer of the
     same function read the first one's inputs (measured with casadi 3.8.2), and
-    `filter_forward` is not re-entrant anyway.
+    `filter_forward` is not re-entrant anyway.  The buffer is returned so that the cache keeps it alive.
     """
     chunk = _filter_chunk(j_flat, normals_flat, layout, n_chunk)
     n, N = layout.n_err, n_chunk

@@ -237,8 +237,7 @@ class _Problem:
                 _, jac_all = self.solver.get_function("nlp_jac_g")(sym["wfull"], sym["p"])
                 jac = jac_all[:self.n_g, :]
             else:
-                expr = {"e": sym["E"], "g": sym["g_core"], "xs": ca.vec(sym["xs"])}[name]
-                jac = ca.jacobian(expr, sym["wfull"])
+                jac = ca.jacobian({"e": sym["E"], "xs": ca.vec(sym["xs"])}[name], sym["wfull"])
             self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["wfull"], sym["p"]], [jac])
         if "expand" not in self._lazy:
             self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
@@ -525,8 +524,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
-        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "g_core": g_core,
-                 "xs": xs, **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
+        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "xs": xs, **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0

@@ -291,7 +291,8 @@ def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inerti
     part = arc.slice(t_e, stop_s)
     if part.n < 2:
         return None
-    fm = ekf.filter_model(sm.filter_settings(settings), "panels" if prev.model.n_faces else "walk")
+    es = sm.filter_settings(settings)
+    fm = ekf.filter_model(es, "panels" if prev.model.n_faces else "walk")
     L = fm.layout
     A = sm._z0_map(prev, t_e)                                   # z = (q, ω, k, c, m, faces) at t_e
     z = A @ prev.w_opt
@@ -316,9 +317,8 @@ def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inerti
         tk = prev.model.dipole_knots_s
         x0[L.nominal(L.mdot)] = (prev.m_knots[-1] - prev.m_knots[-2]) / (tk[-1] - tk[-2])
     if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
-        x0[:7] = sm.nodes_from_track(sm.Track(np.array([t_e]), x0[None, :7], m[None], c[None] * 0.0),
+        x0[:7] = sm.nodes_from_track(sm.Track(np.array([t_e]), x0[None, :7], m[None], c[None]),
                                      part.t_s[:1], arc, inertia, settings.max_step_s)[0]
-    es = sm.filter_settings(settings)
     hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s))
     xf = hist.x_filt
     if not np.all(np.isfinite(xf)):
