@@ -773,7 +773,7 @@ def _fig_windows(ctx: _Context) -> None:
         if seams:
             ts = ctx.tx(np.array([x["t_s"] for x in seams]) + off)
             ax_s.semilogy(ts, [max(x["jump_deg"], 1e-5) for x in seams], "o", color=col, ms=4,
-                          label=f"{r.method}: jump at the seam")
+                          label=f"{r.method}: windows' difference mid-overlap")
             ax_s.semilogy(ts, [max(x["sigma_before_deg"], x["sigma_after_deg"]) for x in seams], "_", color=col,
                           ms=10, mew=2, label="its 1σ (the larger side)")
         ks = st.get("k_series") or []
@@ -798,7 +798,7 @@ def _fig_windows(ctx: _Context) -> None:
     ax_c.set_yscale("log")
     ax_c.set_title("each window's robust chi-square per reading (bar over its span; black: not accepted)",
                    fontsize=9)
-    ax_s.set_ylabel("attitude jump (deg)")
+    ax_s.set_ylabel("windows' difference (deg)")
     ax_s.set_title("attitude jump where consecutive windows meet, against the 1-sigma there", fontsize=9)
     ax_k.set_ylabel("scale k")
     ax_k.set_title("scale factor k estimated by each window (±1σ)", fontsize=9)
@@ -812,8 +812,11 @@ def _fig_windows(ctx: _Context) -> None:
     n_ev = sum(len(st.get("events") or []) for _, st, _ in rows)
     _save(ctx, fig, "fig_windows", "Windows and seams",
           "Long arcs run as overlapping windows, each carrying the previous one's estimate as an arrival cost. "
-          "Top: the fit of every window; middle: the attitude jump at each seam (a dot) against the 1-sigma "
-          "there (a bar): dots below their bars mean a continuous history; bottom: k per window. Vertical "
+          "Top: the fit of every window; middle: at each seam, how far the two windows' attitudes differ in "
+          "the middle of their overlap (a dot: the jump a hard switch there would make) against the 1-sigma "
+          "there (a bar); the stitched history passes smoothly from one to the other across the overlap, so "
+          "it has no jump; dots below their bars mean windows that agree within their uncertainty; bottom: "
+          "k per window. Vertical "
           f"lines mark the {n_ev} recorded events (re-seeds by the DE search, rejected windows, new segments "
           "after long gaps).")
 

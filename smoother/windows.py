@@ -18,12 +18,14 @@ before.  Per segment:
    disagrees with the prediction (arrival-cost residual beyond its chi-square
    99.9 % point) is re-seeded by the DE search; every such event is recorded.
 
-Stitching: each window contributes the readings between the midpoints of its
-overlaps with its neighbours; at each seam the two windows' attitudes at the
-reading nearest the seam are compared (``seam_jump_deg`` against the 1-sigma
-there).  k, ΔB and the dipole are joined into time series (the last window's
-k, which holds the whole segment's information through the arrival costs,
-is the segment's k).
+Stitching: over each overlap the stitched history passes from the earlier
+window's estimate to the later one's (slerp, with a smoothstep weight in time,
+`blend_weight`), so attitude and rate are continuous; at each seam the two
+windows' disagreement is recorded (at the overlap's middle, where a hard
+switch would jump, and its largest over the overlap, against the 1-sigma
+there).  k, ΔB and the dipole are joined into time series switching at the
+overlaps' middles (the last window's k, which holds the whole segment's
+information through the arrival costs, is the segment's k).
 
 Every finished window is checkpointed atomically (``window-NNNN.npz``) under
 the run's output folder; ``--resume`` reloads them, rebuilds the last
@@ -427,27 +429,70 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
 # --------------------------------------------------------------------------- the run
 
 def _core(r: WindowResult) -> np.ndarray:
+    """The readings a window's parameters speak for: between the middles of its overlaps."""
     w = r.window
     return (r.t_s >= w.core_start_s) & (r.t_s < w.core_stop_s)
 
 
-def _seam(prev: WindowResult, cur: WindowResult) -> dict:
-    """Attitude jump at the seam between two windows, at the reading nearest the seam, against 1-sigma.
+def _overlap(prev: WindowResult, cur: WindowResult) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``prev`` and ``cur`` of the readings both windows hold (the overlap), in time order."""
+    i = np.nonzero(prev.t_s >= cur.t_s[0])[0]
+    j = np.searchsorted(cur.t_s, prev.t_s[i])
+    ok = (j < len(cur.t_s)) & (np.abs(cur.t_s[np.minimum(j, len(cur.t_s) - 1)] - prev.t_s[i]) < 1e-9)
+    return i[ok], j[ok]
 
-    The two estimates differ by a random amount of variance about P_before −
-    P_after (the later window knows all the earlier one knew, through its
-    arrival cost, and more), so the jump is compared with the larger sigma.
+
+def blend_weight(t_s: np.ndarray, a: float, b: float) -> np.ndarray:
+    """The later window's weight across an overlap [a, b]: smoothstep 3u² − 2u³ of u = (t − a)/(b − a).
+
+    0 at the earlier window's side, 1 at the later one's, with zero slope at
+    both ends, so the stitched attitude and rate are continuous.
     """
-    t = cur.window.core_start_s
-    i = int(np.argmin(np.abs(prev.t_s - t)))
-    j = int(np.argmin(np.abs(cur.t_s - prev.t_s[i])))
-    jump = float(np.degrees(att.error_angle_rad(cur.q[j], prev.q[i])))
-    sig_prev = float(np.degrees(np.sqrt(np.trace(prev.cov_att[i]))))
-    sig_next = float(np.degrees(np.sqrt(np.trace(cur.cov_att[j]))))
-    # the output's 1-sigma at the seam: the earlier window's (it holds less data, so the larger) side
-    sig = max(sig_prev, sig_next)
-    return {"t_s": float(cur.t_s[j]), "jump_deg": jump, "sigma_before_deg": sig_prev, "sigma_after_deg": sig_next,
-            "jump_over_sigma": jump / sig if sig > 0 else float("inf")}
+    u = np.clip((np.asarray(t_s, float) - a) / max(b - a, 1e-9), 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _blend(prev: WindowResult, cur: WindowResult, i: np.ndarray, j: np.ndarray) -> tuple:
+    """The stitched estimate over an overlap: each window's, weighted from the earlier to the later.
+
+    Attitude by slerp, rate and residual linearly (the residual to first
+    order in the small difference); the covariance as the same mixture,
+    (1−w)P₁ + wP₂, an upper bound of the blend's whatever the two windows'
+    correlation (they share the overlap's readings, so it is not zero).
+    """
+    t = prev.t_s[i]
+    w = blend_weight(t, t[0], t[-1])
+    q1, q2 = prev.q[i], cur.q[j]
+    q2 = q2 * np.where(np.sum(q1 * q2, axis=1) < 0, -1.0, 1.0)[:, None]
+    rel = att.to_rotvec(att.multiply(q2, att.conjugate(q1)))        # q2 = exp(rel) q1
+    q = att.multiply(att.from_rotvec(w[:, None] * rel), q1)
+    mix = lambda a, b: (1 - w).reshape((-1,) + (1,) * (a.ndim - 1)) * a + w.reshape((-1,) + (1,) * (a.ndim - 1)) * b
+    return (t, q, mix(prev.omega[i], cur.omega[j]), mix(prev.cov_att[i], cur.cov_att[j]),
+            mix(prev.sigma_omega[i], cur.sigma_omega[j]), mix(prev.residual[i], cur.residual[j]))
+
+
+def _seam(prev: WindowResult, cur: WindowResult, i: np.ndarray, j: np.ndarray) -> dict:
+    """How far the two windows disagree over their overlap, against the 1-sigma there.
+
+    The stitched history blends them across the overlap (`_blend`), so it has
+    no jump; ``jump_deg`` is the jump a hard switch at the overlap's middle
+    would make (the two estimates' difference there), ``max_jump_deg`` the
+    largest difference over the overlap.  The two differ by a random amount
+    of variance about P_before − P_after (the later window knows all the
+    earlier one knew, through its arrival cost, and more), so it is compared
+    with the larger sigma.
+    """
+    d = np.degrees(att.error_angle_rad(cur.q[j], prev.q[i]))
+    sig_prev = np.degrees(np.sqrt(np.trace(prev.cov_att[i], axis1=1, axis2=2)))
+    sig_next = np.degrees(np.sqrt(np.trace(cur.cov_att[j], axis1=1, axis2=2)))
+    sig = np.maximum(sig_prev, sig_next)
+    m = int(np.argmin(np.abs(prev.t_s[i] - cur.window.core_start_s)))
+    worst = int(np.argmax(d / np.maximum(sig, 1e-12)))
+    return {"t_s": float(prev.t_s[i][m]), "jump_deg": float(d[m]), "sigma_before_deg": float(sig_prev[m]),
+            "sigma_after_deg": float(sig_next[m]),
+            "jump_over_sigma": float(d[m] / sig[m]) if sig[m] > 0 else float("inf"),
+            "overlap_s": [float(prev.t_s[i][0]), float(prev.t_s[i][-1])], "max_jump_deg": float(np.max(d)),
+            "max_jump_over_sigma": float(d[worst] / sig[worst]) if sig[worst] > 0 else float("inf")}
 
 
 def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> ParameterSeries:
@@ -501,20 +546,42 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     last: WindowResult | None = None
     prev_sol: sm.Solution | None = None
 
-    def absorb(r: WindowResult):
-        nonlocal last
-        records.append(r.record)
-        if r.accepted:
-            c = _core(r)
+    emitted_to = -np.inf          # the stitched history holds the last accepted window's readings before this
+
+    def emit(r: WindowResult, stop_s: float = np.inf):
+        """The readings of ``r`` from where the history stands to before ``stop_s``, unblended."""
+        nonlocal emitted_to
+        c = (r.t_s >= emitted_to) & (r.t_s < stop_s)
+        if np.any(c):
             cores.append((r.t_s[c], r.q[c], r.omega[c], r.cov_att[c], r.sigma_omega[c], r.residual[c]))
+        emitted_to = max(emitted_to, stop_s)
+
+    def absorb(r: WindowResult):
+        nonlocal last, emitted_to
+        records.append(r.record)
+        follows = last is not None and last.accepted and last.window.segment == r.window.segment
+        if follows and r.accepted:
+            i, j = _overlap(last, r)
+            keep = last.t_s[i] >= emitted_to            # overlaps that touch share a reading: emitted once
+            i, j = i[keep], j[keep]
+            if len(i) >= 2:
+                emit(last, stop_s=last.t_s[i[0]])
+                cores.append(_blend(last, r, i, j))
+                emitted_to = np.nextafter(last.t_s[i[-1]], np.inf)
+                seams.append(_seam(last, r, i, j))
+            else:
+                emit(last, stop_s=r.t_s[0])
+        elif last is not None and last.accepted:
+            emit(last)                          # no blend with what follows: the rest of its readings
+        if r.accepted:
+            if not follows:
+                emitted_to = -np.inf
             a = max(r.window.core_start_s, r.t_s[0])
             b = min(r.window.core_stop_s, r.t_s[-1])
             bias_parts.append((r.bias, a, b))
             dipole_parts.append((r.dipole, a, b))
             k_rows.append({"segment": r.window.segment, "window": r.window.index, "t_s": float(0.5 * (a + b)),
                            "k": r.k, "sigma_k": r.sigma_k})
-            if last is not None and last.accepted and last.window.segment == r.window.segment:
-                seams.append(_seam(last, r))
         last = r
         bar.update(round(min(r.window.core_stop_s, arc.t_s[-1]) - max(r.window.core_start_s, arc.t_s[0])))
         bar.set_postfix_str(f"window {len(records)}/{len(windows)}, chi2/n {r.record['chi2_robust']:.2f}")
@@ -545,6 +612,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
             # 110 s without)
             sm.release_problems(keep=[prev_sol.problem] if prev_sol is not None else [])
     bar.close()
+    if last is not None and last.accepted:
+        emit(last)
     est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
                   t_all, len(done))
     est.stats["panels"] = settings.panels

@@ -202,7 +202,13 @@ def test_windowed_run_is_accurate_continuous_and_covers_every_reading(windowed_r
     assert np.degrees(np.sqrt(np.mean(err ** 2))) < 0.1
     assert len(est.stats["seams"]) == 2
     for s in est.stats["seams"]:
-        assert s["jump_over_sigma"] < 1.0
+        assert s["jump_over_sigma"] < 1.0 and s["max_jump_over_sigma"] < 1.0
+    # no jump in the stitched history: each step between readings is the rotation the rate makes (a hard
+    # switch between the windows would add their difference at the seam)
+    step = np.degrees(att.error_angle_rad(est.q[1:], est.q[:-1]))
+    turn = np.degrees(np.linalg.norm(est.omega_body_rad_s[:-1], axis=1) * np.diff(est.t_s))
+    smallest = min(s["jump_deg"] for s in est.stats["seams"])
+    assert np.max(np.abs(step - turn)) < 0.1 * smallest, (np.max(np.abs(step - turn)), smallest)
     assert len(list(folder.glob("window-*.npz"))) == 3
 
 
