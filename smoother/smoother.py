@@ -195,9 +195,15 @@ def dipole_densities(settings: SmootherSettings) -> tuple[float, float]:
 
 
 def _pseudo_huber_root(r, delta):
-    """Square-root kernel: ½ e² = δ² (sqrt(1 + (r/δ)²) − 1), sign of r kept (Triggs et al. 2000)."""
-    rho = delta * delta * (ca.sqrt(1 + (r / delta) ** 2) - 1)
-    return ca.sign(r) * ca.sqrt(2 * rho + 1e-300)
+    """Square-root kernel: ½ e² = δ² (sqrt(1 + (r/δ)²) − 1), sign of r kept (Triggs et al. 2000).
+
+    Written as e = r sqrt(2 / (1 + sqrt(1 + (r/δ)²))), the same function without the
+    cancellation of sqrt(1 + u²) − 1: in the form sign(r) sqrt(2ρ) that difference
+    rounds to zero for |r| < ~5e-8 δ, and a reading that close to its prediction
+    got e = 1e-150 and a derivative of ~1e145 (seen once in 50 1-h arcs: a
+    covariance of 1e-137 deg and an IPOPT stop at "acceptable level").
+    """
+    return r * ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + (r / delta) ** 2)))
 
 
 @dataclass

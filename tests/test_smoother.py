@@ -460,3 +460,22 @@ def test_steps_and_slots_cover_every_reading_and_hermite_weights_are_exact_for_c
     states = np.zeros((3, 7))
     states[:, 4] = np.radians([0.5, 4.0, 1.0])
     assert sm.with_step_for(settings, states).max_step_s == pytest.approx(settings.max_step_deg / 4.0)
+
+
+def test_the_robust_kernel_is_accurate_and_smooth_at_tiny_residuals():
+    """½ e² = δ² (sqrt(1 + (r/δ)²) − 1): e ≈ r and de/dr ≈ 1 near zero, where the direct form cancels to 0
+    (a reading 4e-8 sigma from its prediction once gave e = 1e-150 and a derivative of 1e145)."""
+    import casadi as ca
+
+    r = ca.SX.sym("r")
+    f = ca.Function("k", [r], [sm._pseudo_huber_root(r, 3.0), ca.jacobian(sm._pseudo_huber_root(r, 3.0), r)])
+    for x in (0.0, 4.25e-8, -1e-9, 1e-5):
+        e, de = (float(v) for v in f(x))
+        assert e == pytest.approx(x * (1 - x * x / 72.0), rel=1e-12, abs=1e-300)
+        assert de == pytest.approx(1.0, rel=1e-9)
+    for x in (-20.0, -1.0, 0.01, 2.5, 50.0):   # where the direct form is accurate
+        direct = np.sign(x) * np.sqrt(2 * 9.0 * (np.sqrt(1 + (x / 3.0) ** 2) - 1))
+        e, de = (float(v) for v in f(x))
+        assert e == pytest.approx(direct, rel=1e-10)
+        h = 1e-6 * max(1.0, abs(x))
+        assert de == pytest.approx((float(f(x + h)[0]) - float(f(x - h)[0])) / (2 * h), rel=1e-6)
