@@ -145,7 +145,13 @@ def synthetic(tmp: Path, tag: str, duration: float, seed: int, field_error: bool
         assert "[dipole]\nenabled = false" in spec
     (d / "spec.toml").write_text(spec)
     simulate_spec(d / "spec.toml", d / "case")
-    return d / "case" / "case.toml"
+    path = d / "case" / "case.toml"
+    if not field_error:
+        # a model-consistent arc is run with the model it came from (the IGRF exact), so that the
+        # covariance is the Cramér-Rao bound of that model
+        text = path.read_text()
+        path.write_text(text.replace("[truth]", "[smoother]\nfield_error_nT = 0.0\n\n[truth]", 1))
+    return path
 
 
 def main(argv=None) -> int:

@@ -64,6 +64,14 @@ class SmootherSettings:
                                           "is then on each change of the piecewise-linear dipole's slope at a knot "
                                           "(1-sigma from both densities); 0: the walk alone (same meaning and "
                                           "default as [ekf])", minimum=0.0)
+    field_error_nT: float = _f(30.0, "RMS magnitude of the field the IGRF misses (crust beyond degree 13, external "
+                               "fields), nT: estimated with the rest as a Gauss-Markov vector in GCRF, piecewise "
+                               "linear between knots (same meaning as [ekf]); 0 trusts the IGRF exactly.  The "
+                               "default is the order of the IGRF's errors in low orbit in quiet conditions "
+                               "(docs/design/smoother.md has the reasoning and the measurements)", minimum=0.0)
+    field_error_correlation_s: float = _f(300.0, "correlation time of that field along the orbit, s", minimum=0.0,
+                                          exclusive_minimum=True)
+    field_error_knot_s: float = _f(60.0, "spacing of the field-error knots, s", minimum=0.0, exclusive_minimum=True)
     rigid_check: bool = _f(True, "after the solve, refit with the rigid model (constant bias, no process torque, "
                            "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
                            "consistent with white noise (within 4 sqrt(2/n) of 1): the readings then hold "

@@ -7,7 +7,9 @@ Unknowns (all scaled to order one, see `_Scales`):
   gets ``|q_0| = 1``; the readings and gravity gradient normalise q inside);
 - the scale ``k`` and the offsets ``c = k ΔB`` (sensor units) at bias knots;
 - the residual dipole at dipole knots (none, constant, or piecewise linear);
-- optionally a constant process-noise torque per interval with a Gaussian prior.
+- optionally a constant process-noise torque per interval with a Gaussian prior;
+- optionally the field the IGRF misses, a Gauss-Markov vector in GCRF at
+  field-error knots (``field_error_nT > 0``), added to the model field at the readings.
 
 Each shooting interval is integrated by P equal RK4 steps (`dynamics.rk4_step`),
 none longer than ``max_step_s`` nor turning the body more than ``max_step_deg``
@@ -21,7 +23,8 @@ depends only on ``(M, S, P, knots)`` and is built once per shape and reused
 
 Objective: ½‖E‖² with E the stacked residuals: readings ``(y − ŷ)/σ`` through a
 pseudo-Huber square-root kernel when ``robust = huber``, the dipole and bias
-random-walk priors between knots, and the torque prior.  The Hessian is
+random-walk priors between knots, the torque prior, the field error's
+Gauss-Markov prior and the arrival cost of a window.  The Hessian is
 Gauss-Newton (``JᵀJ``) by default, exact on request.
 """
 
@@ -48,6 +51,7 @@ from .sun import sun_and_light
 W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
 C_SCALE = 100.0            # offsets k·ΔB in units of 100 sensor units
 M_SCALE_AM2 = 0.01         # dipole unknowns in units of 0.01 A m^2
+FE_SCALE_NT = 10.0         # field-error unknowns in units of 10 nT
 
 
 @dataclass(frozen=True)
@@ -176,10 +180,15 @@ class Model:
     bias_knots_s: np.ndarray    # (nc,)
     torque: bool
     normals: tuple = ()         # unit outward normals of the faces with a panel dipole (panels model), body axes
+    field_knots_s: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (nf,) field-error knots; none: off
 
     @property
     def n_faces(self) -> int:
         return len(self.normals)
+
+    @property
+    def n_field(self) -> int:
+        return len(self.field_knots_s)
 
 
 def dipole_densities(settings: SmootherSettings) -> tuple[float, float]:
@@ -283,7 +292,8 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     derivatives (`slot_coefficients`), d (3F) face dipoles A m², sun (3, P+1)
     Sun unit vector GCRF and lit (P+1) illumination at the step ends (linear
     over a step; the faces' dipole is evaluated at every RK4 stage from its
-    state).  A slot's state is read off the steps by cubic Hermite
+    state), fe (3) nT the field error added to the model field at the slots
+    (the readings only: 30 nT of it changes the torque by 1e-3 of itself).  A slot's state is read off the steps by cubic Hermite
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
@@ -307,6 +317,7 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     d = ca.SX.sym("d", 3 * nf)
     sun = ca.SX.sym("sun", 3, P + 1)
     lit = ca.SX.sym("lit", P + 1)
+    fe = ca.SX.sym("fe", 3)
     x = x0
     xs_end, slopes = [x0], []
     extra = None
@@ -329,9 +340,9 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     q = xs[:4, :]               # SX is elementwise: the fit function holds only these rows' expressions
     es = []
     for s in range(S):
-        yhat = dyn.reading(q[:, s], bs[:, s], oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
+        yhat = dyn.reading(q[:, s], bs[:, s] + fe, oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
         es.append(w[s] * (y[s] - yhat))
-    args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit]
+    args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
     return fit, slots
@@ -368,8 +379,9 @@ def weight_patterns(layout: Layout, model: Model) -> dict:
     mid = 0.5 * (layout.node_t_s[:-1] + layout.node_t_s[1:])
     out = {}
     for name, knots, t in (("Wc", model.bias_knots_s, mid), ("Wc0", model.bias_knots_s, layout.node_t_s[:1]),
-                           ("Wm", model.dipole_knots_s, mid), ("Wm0", model.dipole_knots_s, layout.node_t_s[:1])):
-        if name.startswith("Wm") and model.dipole == "none":
+                           ("Wm", model.dipole_knots_s, mid), ("Wm0", model.dipole_knots_s, layout.node_t_s[:1]),
+                           ("Wf", model.field_knots_s, mid), ("Wf0", model.field_knots_s, layout.node_t_s[:1])):
+        if (name.startswith("Wm") and model.dipole == "none") or (name.startswith("Wf") and not model.n_field):
             out[name] = ((0,), (0,))
             continue
         r, c = np.nonzero(hat_weights(t, knots))
@@ -396,7 +408,7 @@ IPOPT_TOL = 1e-6
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
            settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
-           normals: tuple = ()) -> _Problem:
+           normals: tuple = (), nfe: int = 0) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -409,7 +421,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     solution (residuals, slots, Jacobians for the covariance) takes the
     unlifted w; the solver's vector is w followed by the copies.  The face
     dipoles D of the panels model (3 per face, constant over the arc) are
-    not lifted: 3F dense columns cost 3F directions, as copies would.
+    not lifted: 3F dense columns cost 3F directions, as copies would.  The
+    field-error knots Fe (3, nfe) are lifted like the offsets.
     """
     t0 = time.perf_counter()
     nf = len(normals)
@@ -422,15 +435,19 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     Md = ca.MX.sym("Md", 3, nm) if dipole_on else ca.MX(3, 0)
     Tq = ca.MX.sym("T", 3, M) if torque else ca.MX(3, 0)
     D = ca.MX.sym("D", 3 * nf)
+    Fe = ca.MX.sym("Fe", 3, nfe) if nfe else ca.MX(3, 0)
     parts = [ca.vec(X), ks, ca.vec(C)] + ([ca.vec(Md)] if dipole_on else []) + ([ca.vec(Tq)] if torque else []) \
-        + ([D] if nf else [])
+        + ([D] if nf else []) + ([ca.vec(Fe)] if nfe else [])
     wvec = ca.vertcat(*parts)
     # the per-interval copies (scaled like their originals)
     Kl = ca.MX.sym("K_l", 1, M)
     Cl = ca.MX.sym("C_l", 3, M)
     Ml = ca.MX.sym("M_l", 3, M) if dipole_on else ca.MX(3, 0)
-    lifted = ca.vertcat(ca.vec(Kl), ca.vec(Cl), *([ca.vec(Ml)] if dipole_on else []))
+    Fl = ca.MX.sym("F_l", 3, M) if nfe else ca.MX(3, 0)
+    lifted = ca.vertcat(ca.vec(Kl), ca.vec(Cl), *([ca.vec(Ml)] if dipole_on else []),
+                        *([ca.vec(Fl)] if nfe else []))
     wfull = ca.vertcat(wvec, lifted)
+    nz = 14 + 3 * nf + (3 if nfe else 0)        # the arrival cost's z0, `_z0_map`
     # parameters
     P = {
         "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M),
@@ -438,20 +455,26 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         "y": ca.MX.sym("y", S, M), "w": ca.MX.sym("w", S, M),
         "ca": ca.MX.sym("ca", n_steps + 1, S * M), "cb": ca.MX.sym("cb", n_steps + 1, S * M),
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
+        "Wf": ca.MX.sym("Wf", len(patterns["Wf"][0])), "Wf0": ca.MX.sym("Wf0", len(patterns["Wf0"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
         # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces),
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
-        "z0_mean": ca.MX.sym("z0_mean", 14 + 3 * nf), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", 14 + 3 * nf, 14 + 3 * nf),
+        "z0_mean": ca.MX.sym("z0_mean", nz), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", nz, nz),
         "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
         # panels model: Sun direction and illumination at the step ends, prior sigma of a face dipole
         "sun": ca.MX.sym("sun", 3, (n_steps + 1) * M if nf else 0),
         "lit": ca.MX.sym("lit", n_steps + 1 if nf else 0, M if nf else 0),
         "prior_panel": ca.MX.sym("prior_panel"),
+        # field error: stationary sigma of a component at the first knot, then each knot's AR(1) coefficient
+        # on the one before and the sigma of its innovation
+        "prior_f0": ca.MX.sym("prior_f0"), "phi_f": ca.MX.sym("phi_f", max(nfe - 1, 0)),
+        "prior_f": ca.MX.sym("prior_f", max(nfe - 1, 0)),
     }
-    shapes = {"Wc": (M, nc), "Wm": (M, max(nm, 1)), "Wc0": (nc, 1), "Wm0": (max(nm, 1), 1)}
+    shapes = {"Wc": (M, nc), "Wm": (M, max(nm, 1)), "Wc0": (nc, 1), "Wm0": (max(nm, 1), 1), "Wf": (M, max(nfe, 1)),
+              "Wf0": (max(nfe, 1), 1)}
     Wmat = {n: ca.MX(_sparsity(shapes[n], patterns[n]), P[n]) for n in shapes}
     pvec = ca.vertcat(*[ca.vec(v) for v in P.values()])
     k = P["k_ref"] * ks
@@ -461,15 +484,18 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     Kl_of_w = ca.repmat(ks, 1, M)
     Cl_of_w = ca.mtimes(C, Wmat["Wc"].T)                             # (3, M), scaled
     Ml_of_w = ca.mtimes(Md, Wmat["Wm"].T) if dipole_on else ca.MX(3, 0)
-    lifted_of_w = ca.vertcat(ca.vec(Kl_of_w), ca.vec(Cl_of_w), *([ca.vec(Ml_of_w)] if dipole_on else []))
+    Fl_of_w = ca.mtimes(Fe, Wmat["Wf"].T) if nfe else ca.MX(3, 0)
+    lifted_of_w = ca.vertcat(ca.vec(Kl_of_w), ca.vec(Cl_of_w), *([ca.vec(Ml_of_w)] if dipole_on else []),
+                             *([ca.vec(Fl_of_w)] if nfe else []))
     g_lift = lifted - lifted_of_w
     m_int = M_SCALE_AM2 * Ml if dipole_on else ca.MX.zeros(3, M)
     tau_int = Tq * P["prior_tau"] if torque else ca.MX.zeros(3, M)
     d_int = ca.repmat(M_SCALE_AM2 * D, 1, M) if nf else ca.MX(0, M)
     sun_int = P["sun"] if nf else ca.MX(3, (n_steps + 1) * M)
     lit_int = P["lit"] if nf else ca.MX(n_steps + 1, M)
+    fe_int = FE_SCALE_NT * Fl if nfe else ca.MX.zeros(3, M)
     args = [Xphys[:, :M], m_int, tau_int, P["k_ref"] * Kl, C_SCALE * Cl, P["h"], P["b"], P["r"], P["bs"],
-            P["oh"], P["y"], P["w"], P["ca"], P["cb"], d_int, sun_int, lit_int]
+            P["oh"], P["y"], P["w"], P["ca"], P["cb"], d_int, sun_int, lit_int, fe_int]
     x_end, e_raw = F(*args)
     xs = F_slots(*args)
     r_norm = ca.vec(e_raw) / P["sigma"]
@@ -489,9 +515,15 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         e_terms.append(ca.vec(Tq))
     if nf:
         e_terms.append(D * M_SCALE_AM2 / P["prior_panel"])
+    if nfe:
+        e_terms.append(Fe[:, 0] * FE_SCALE_NT / P["prior_f0"])
+    if nfe > 1:
+        innov = Fe[:, 1:] - Fe[:, :-1] * ca.repmat(P["phi_f"].T, 3, 1)
+        e_terms.append(ca.vec(innov) * FE_SCALE_NT / ca.vec(ca.repmat(P["prior_f"].T, 3, 1)))
     c0 = C_SCALE * ca.mtimes(C, Wmat["Wc0"])
     m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
-    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D)
+    f0 = [FE_SCALE_NT * ca.mtimes(Fe, Wmat["Wf0"])] if nfe else []
+    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     f = 0.5 * ca.sumsqr(E)
@@ -515,7 +547,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     index = {}
     o = 0
     for name, size in [("X", 7 * (M + 1)), ("k", 1), ("C", 3 * nc), ("Md", 3 * nm if dipole_on else 0),
-                       ("T", 3 * M if torque else 0), ("D", 3 * nf)]:
+                       ("T", 3 * M if torque else 0), ("D", 3 * nf), ("F", 3 * nfe)]:
         index[name] = slice(o, o + size)
         o += size
     # functions of the unlifted w: the copies substituted by what they equal
@@ -544,7 +576,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     threads = eval_threads()
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
            settings.robust, settings.hessian, settings.max_iter, dipole_on, threads, model.normals,
-           dipole_densities(settings)[1] > 0)
+           dipole_densities(settings)[1] > 0, model.n_field)
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
     if key in _SOLVERS:
@@ -553,7 +585,8 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
         while len(_SOLVERS) >= MAX_CACHED_PROBLEMS:      # a long sweep meets many shapes: bound the memory
             _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
-                               settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals)
+                               settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals,
+                               nfe=model.n_field)
     return _SOLVERS[key]
 
 
@@ -591,7 +624,8 @@ class Prior:
     """Arrival cost of a window: a Gaussian prior on z0 = (q, ω at the first node, k, c(t0), m(t0)).
 
     ``mean`` (14,) physical units (rad/s, sensor units, A m²; order `Z0_NAMES`), followed by
-    the face dipoles (3F, A m²) with the panels model; ``sqrt_info`` (14+3F, 14+3F) a
+    the face dipoles (3F, A m²) with the panels model and the field error (3, nT GCRF) with
+    ``field_error_nT`` (`z0_size`); ``sqrt_info`` (n, n) a
     square root R of the information (RᵀR = P⁻¹,
     rank-deficient where a direction carries no information, e.g. the
     quaternion's norm).  Zero information switches the prior off.
@@ -614,6 +648,7 @@ class Initial:
     c_knots: np.ndarray
     m_knots: np.ndarray
     d_faces: np.ndarray | None = None       # None: zero
+    f_knots: np.ndarray | None = None       # field error (nf, 3) nT at the field-error knots; None: zero
 
 
 @dataclass
@@ -623,7 +658,8 @@ class Solution:
     ``x_nodes`` (M+1, 7); ``k``; ``c_knots`` (nc, 3) offsets k·ΔB (sensor
     units); ``m_knots`` (nm, 3) A m²; ``tau`` (M, 3) N m; ``x_slots`` (M, S, 7);
     ``e_raw`` (M, S) raw residuals at the slots; ``d_faces`` (F, 3) face dipoles
-    A m² (panels model; F = 0 without); ``chi2`` per reading; timings and IPOPT status.
+    A m² (panels model; F = 0 without); ``f_knots`` (nf, 3) the field error at its knots, nT GCRF
+    (none without); ``chi2`` per reading; timings and IPOPT status.
     """
 
     layout: Layout
@@ -646,6 +682,7 @@ class Solution:
     p_val: np.ndarray
     problem: _Problem = field(repr=False)
     d_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    f_knots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # field error at its knots, nT
     root: np.ndarray | None = field(default=None, repr=False)     # `covariance_root`, once computed
 
 
@@ -687,12 +724,17 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     else:
         prior_m2 = np.ones(max(nm - 2, 0))
     tau_sigma = settings.sigma_torque_Nm / np.sqrt(settings.shooting_interval_s)
-    nz = 14 + 3 * model.n_faces
+    nz = z0_size(model)
     z0_mean, z0_info = np.zeros(nz), np.zeros((nz, nz))
+    # an arrival cost holds the earlier windows' information *with* their priors: the faces' prior and
+    # the field error's stationary prior at the first knot are then not applied again
+    n_prior = len(prior.mean) if prior.active else 0
+    carried = {"faces": bool(model.n_faces) and n_prior >= 14 + 3 * model.n_faces,
+               "field": bool(model.n_field) and n_prior == nz}
     if prior.active:
-        if len(prior.mean) not in (14, nz):
+        if len(prior.mean) not in (14, 14 + 3 * model.n_faces, nz):
             raise ValueError(f"an arrival cost of {len(prior.mean)} components for a model with {nz}")
-        z0_mean[:len(prior.mean)] = prior.mean       # a 14-component prior leaves the faces free
+        z0_mean[:len(prior.mean)] = prior.mean       # a shorter prior leaves the faces and field error free
         z0_info[:len(prior.mean), :len(prior.mean)] = prior.sqrt_info
     if model.n_faces:
         sun, lit = sun_and_light(arc.epoch0, ends_t.ravel(), r)
@@ -709,11 +751,35 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
         "Wm0": (hat_weights(layout.node_t_s[:1], model.dipole_knots_s)[0] if model.dipole != "none"
                 else np.zeros(1)),
-        "sun": sun, "lit": lit, "prior_panel": settings.sigma_panel_Am2,
+        "sun": sun, "lit": lit, "prior_panel": settings.sigma_panel_Am2 if not carried["faces"] else OFF_SIGMA,
+        "Wf": hat_weights(mid, model.field_knots_s) if model.n_field else np.zeros((M, 1)),
+        "Wf0": hat_weights(layout.node_t_s[:1], model.field_knots_s)[0] if model.n_field else np.zeros(1),
+        **_field_priors(model, settings, first_carried=carried["field"]),
     }
-    for n in ("Wc", "Wm", "Wc0", "Wm0"):
+    for n in ("Wc", "Wm", "Wc0", "Wm0", "Wf", "Wf0"):
         vals[n] = _nonzeros(vals[n], prob.wshapes[n], prob.patterns[n])
     return np.concatenate([np.asarray(vals[n], dtype=float).ravel(order="F") for n in prob.pnames])
+
+
+#: The prior sigma that switches a prior term off (its residual is then ~1e-300 of the unknown).
+OFF_SIGMA = 1e300
+
+
+def _field_priors(model: Model, settings: SmootherSettings, first_carried: bool = False) -> dict:
+    """The field error's Gauss-Markov prior at its knots: f(t_j+1) = φ f(t_j) + u, φ = exp(−Δt/τ).
+
+    Each component has the stationary sigma σ = field_error_nT/√3 (the
+    setting is the vector's RMS magnitude, as in [ekf]) and its innovation
+    u the sigma σ √(1 − φ²), so the knots are exactly the process sampled
+    there; between knots the field error is interpolated linearly.  With
+    ``first_carried`` an arrival cost holds the first knot (and the
+    stationary prior through the earlier windows): its own prior is off.
+    """
+    sd = settings.field_error_nT / np.sqrt(3.0)
+    dt = np.diff(model.field_knots_s)
+    phi = np.exp(-dt / settings.field_error_correlation_s)
+    return {"prior_f0": OFF_SIGMA if first_carried else max(sd, 1e-300), "phi_f": phi,
+            "prior_f": np.maximum(sd * np.sqrt(1.0 - phi ** 2), 1e-300)}
 
 
 def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> np.ndarray:
@@ -728,6 +794,8 @@ def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> 
         w0[prob.index["Md"]] = (np.asarray(init.m_knots) / M_SCALE_AM2).ravel()
     if model.n_faces and init.d_faces is not None and len(init.d_faces) == model.n_faces:
         w0[prob.index["D"]] = (np.asarray(init.d_faces) / M_SCALE_AM2).ravel()
+    if model.n_field and init.f_knots is not None and len(init.f_knots) == model.n_field:
+        w0[prob.index["F"]] = (np.asarray(init.f_knots) / FE_SCALE_NT).ravel()
     return w0
 
 
@@ -761,6 +829,7 @@ def _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s) -> Solution
     m = w[prob.index["Md"]].reshape(-1, 3) * M_SCALE_AM2 if model.dipole != "none" else np.zeros((1, 3))
     tau = w[prob.index["T"]].reshape(M, 3) if model.torque else np.zeros((M, 3))
     d_faces = w[prob.index["D"]].reshape(-1, 3) * M_SCALE_AM2
+    f_knots = w[prob.index["F"]].reshape(-1, 3) * FE_SCALE_NT
     e_raw, E = prob.residual_fn(w, p)
     e_raw = np.array(e_raw).ravel().reshape(M, S)
     xs = np.array(prob.slots_fn(w, p)).reshape(7, M, S).transpose(1, 2, 0)
@@ -770,7 +839,7 @@ def _unpack(prob, w, p, layout, model, k_ref, sigma, stats, solve_s) -> Solution
                     x_slots=xs, e_raw=e_raw, status=stats.get("return_status", "unknown"),
                     success=bool(stats.get("success", False)), iterations=int(stats.get("iter_count", -1)),
                     chi2=chi2, cost=float(0.5 * np.sum(np.square(np.array(E)))), build_s=prob.build_s,
-                    solve_s=solve_s, w_opt=w, p_val=p, problem=prob, d_faces=d_faces)
+                    solve_s=solve_s, w_opt=w, p_val=p, problem=prob, d_faces=d_faces, f_knots=f_knots)
 
 
 def _theta_map(q: np.ndarray) -> np.ndarray:
@@ -788,7 +857,7 @@ def _reduced(prob: _Problem, w: np.ndarray, G: sp.spmatrix) -> tuple[np.ndarray,
     first quaternion's norm, so the dependent unknowns are the nodes 1..M and
     the first quaternion's largest component: G's block on them is block
     bidiagonal with -I on its diagonal and nonsingular.  The free unknowns
-    (the first state's other components, k, offsets, dipole, torques, faces)
+    (the first state's other components, k, offsets, dipole, torques, faces, field-error knots)
     number r = n_w - n_g, a few hundred at most, against n_w + n_g for the
     KKT system.
     """
@@ -940,8 +1009,9 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
 
             raise SettingsError(None, f"[smoother] panel_normals_body: {e}") from None
         normals = tuple(tuple(float(v) for v in row) for row in nrm)
+    fk = knot_times(t0_s, t1_s, settings.field_error_knot_s) if settings.field_error_nT > 0 else np.zeros(0)
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0,
-                 normals=normals)
+                 normals=normals, field_knots_s=fk)
 
 
 def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
@@ -1012,16 +1082,26 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
             if np.any(late) and len(values):
                 j = np.clip(np.searchsorted(track.t_s, knots[late] - 1e-9), 0, len(track.t_s) - 1)
                 values[late] = series[j]
-    return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k, d_faces=prev.d_faces)
+    f_k = np.zeros((model.n_field, 3))
+    if model.n_field and prev.model.n_field:            # inside the previous span; zero (its mean) beyond
+        inside_f = model.field_knots_s <= prev.model.field_knots_s[-1] + 1e-9
+        f_k[inside_f] = _values_at(prev.model.field_knots_s, prev.f_knots, model.field_knots_s[inside_f])
+    return Initial(x_nodes=xn, k=prev.k, c_knots=c_k, m_knots=m_k, d_faces=prev.d_faces, f_knots=f_k)
+
+
+def z0_size(model: Model) -> int:
+    """Components of the arrival-cost vector z0: `Z0_NAMES`, the faces' 3F, the field error's 3 if on."""
+    return 14 + 3 * model.n_faces + (3 if model.n_field else 0)
 
 
 def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
-    """Linear map A (14+3F, n_w): z(t) = A w of the state at node time ``t_s``, k, c(t), m(t) and the faces."""
+    """Linear map A (`z0_size`, n_w): z(t) = A w of the state at node time ``t_s``, k, c(t), m(t), the faces
+    and the field error f(t)."""
     prob, lay, model = sol.problem, sol.layout, sol.model
     j = int(np.argmin(np.abs(lay.node_t_s - t_s)))
     if abs(lay.node_t_s[j] - t_s) > 1e-6:
         raise ValueError(f"t = {t_s} s is not a node of the solution")
-    A = np.zeros((14 + 3 * model.n_faces, prob.n_w))
+    A = np.zeros((z0_size(model), prob.n_w))
     ix = prob.index
     scale = np.array([1, 1, 1, 1, W_SCALE_RAD_S, W_SCALE_RAD_S, W_SCALE_RAD_S])
     for i in range(7):
@@ -1037,6 +1117,10 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
             A[11 + a, ix["Md"].start + a + 3 * np.arange(len(wm))] = M_SCALE_AM2 * wm
     faces = np.arange(3 * model.n_faces)
     A[14 + faces, ix["D"].start + faces] = M_SCALE_AM2
+    if model.n_field:
+        wf = hat_weights(np.array([t_s]), model.field_knots_s)[0]
+        for a in range(3):
+            A[14 + 3 * model.n_faces + a, ix["F"].start + a + 3 * np.arange(len(wf))] = FE_SCALE_NT * wf
     return A
 
 
@@ -1060,7 +1144,7 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     one Gauss-Newton step of the constrained problem gives the filtered mean,
     and the top-left block of the KKT inverse its covariance (Bard 1974),
     both computed in the constraints' null space (`_reduced`).
-    Returns the `Prior` and the covariance (14+3F, 14+3F) of z in physical units.
+    Returns the `Prior` and the covariance (`z0_size`, same) of z in physical units.
     """
     prob = sol.problem
     p = sol.p_val.copy()
@@ -1272,6 +1356,10 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
     sd_kc = np.sqrt(np.maximum(np.diag(cov)[np.r_[ik, ic]], 1e-300))
     stats["k_offset_correlation_max"] = float(np.max(np.abs(cov[ik, ic]) / (sd_kc[0] * sd_kc[1:])))
+    if sol.model.n_field:
+        sf = np.sqrt(np.maximum(np.diag(cov)[ix["F"]], 0.0)).reshape(-1, 3) * FE_SCALE_NT
+        stats["field_error_nT"] = {"frame": "GCRF", "t_s": sol.model.field_knots_s.tolist(),
+                                   "value": sol.f_knots.tolist(), "sigma": sf.tolist()}
     if sol.model.n_faces:
         dip, faces = _dipole_with_faces(sol, cov, arc, arc.t_s[ridx], q)
         stats["panel_dipoles_Am2"] = faces

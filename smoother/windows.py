@@ -174,7 +174,7 @@ def save_checkpoint(folder: Path, r: WindowResult, key: str) -> None:
               "meta": np.frombuffer(json.dumps(meta, default=float).encode(), dtype=np.uint8)}
     if r.w_opt is not None:
         arrays.update(w_opt=r.w_opt, p_val=r.p_val, dipole_knots=r.model.dipole_knots_s,
-                      bias_knots=r.model.bias_knots_s)
+                      bias_knots=r.model.bias_knots_s, field_knots=r.model.field_knots_s)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     _atomic_bytes(folder / f"window-{_ordinal(r.window):04d}.npz", buf.getvalue())
@@ -201,7 +201,8 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
             if "w_opt" in z.files:
                 model = sm.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
                                  bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"],
-                                 normals=tuple(tuple(n) for n in meta["model"].get("normals", ())))
+                                 normals=tuple(tuple(n) for n in meta["model"].get("normals", ())),
+                                 field_knots_s=z["field_knots"] if "field_knots" in z.files else np.zeros(0))
                 w_opt, p_val = z["w_opt"], z["p_val"]
             out.append(WindowResult(window=Window(**meta["window"]), accepted=meta["accepted"],
                                     record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],
@@ -296,7 +297,7 @@ def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inerti
     es = sm.filter_settings(settings)
     fm = ekf.filter_model(es, "panels" if prev.model.n_faces else "walk")
     L = fm.layout
-    A = sm._z0_map(prev, t_e)                                   # z = (q, ω, k, c, m, faces) at t_e
+    A = sm._z0_map(prev, t_e)                   # z = (q, ω, k, c, m, faces, field error) at t_e
     z = A @ prev.w_opt
     AS = A @ sm.covariance_root(prev)
     cz = AS @ AS.T
@@ -309,7 +310,7 @@ def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inerti
     Bm[ekf.B, 8:11] = np.eye(3) / k
     Bm[ekf.B, 7] = -c / k ** 2
     if L.faces is not None:
-        Bm[L.faces, 14:] = np.eye(3 * prev.model.n_faces)
+        Bm[L.faces, 14:14 + 3 * prev.model.n_faces] = np.eye(3 * prev.model.n_faces)
     x0, P0 = fm.extend(np.concatenate([q, z[4:7], m, c / k]), np.zeros((ekf.N_ERR, ekf.N_ERR)))
     covered = np.flatnonzero(np.any(Bm != 0.0, axis=1))
     P0[np.ix_(covered, covered)] = (Bm @ cz @ Bm.T)[np.ix_(covered, covered)]

@@ -109,16 +109,19 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
 
 
-@pytest.mark.parametrize("knotted, panels", [(False, False), (True, False), (True, True)],
-                         ids=["constant", "knotted-bias-and-dipole", "knotted-with-panel-faces"])
-def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
+@pytest.mark.parametrize("knotted, panels, field", [(False, False, False), (True, False, False), (True, True, False),
+                                                   (True, False, True)],
+                         ids=["constant", "knotted-bias-and-dipole", "knotted-with-panel-faces",
+                              "knotted-with-field-error"])
+def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, field):
     """Residual, constraint and slot-state Jacobians (chained through the lifted copies) against central differences."""
     case, arc, truth = short_case
     if knotted:
         settings = SmootherSettings(robust="huber", dipole="linear", dipole_knot_s=40.0, bias="linear",
-                                    bias_knot_s=40.0, panels="on" if panels else "off")
+                                    bias_knot_s=40.0, panels="on" if panels else "off",
+                                    field_error_nT=30.0 if field else 0.0, field_error_knot_s=30.0)
     else:
-        settings = SmootherSettings(robust="huber", dipole="constant")
+        settings = SmootherSettings(robust="huber", dipole="constant", field_error_nT=0.0)
     sub = arc.slice(0.0, 120.0)                  # 6 intervals of 20 s
     layout = _layout(sub, truth, settings)
     model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], settings.dipole)
@@ -127,6 +130,9 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
     init = _truth_initial(sub, truth, layout, model)
     if panels:
         init.d_faces = 0.01 * np.random.default_rng(2).standard_normal((model.n_faces, 3))
+    assert (model.n_field == 5) == field
+    if field:
+        init.f_knots = 20.0 * np.random.default_rng(3).standard_normal((model.n_field, 3))
     p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
     w = sm._pack(prob, init, init.k, model, layout.M) + 1e-3 * np.random.default_rng(0).standard_normal(prob.n_w)
     jacobians = {
@@ -140,7 +146,9 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
     assert len(faces) == 18 * panels
     if panels:   # the arc is sunlit: the faces turn the body, so the readings depend on them
         assert np.all(np.abs(jacobians["E"][0][:, faces]).max(axis=0) > 1e-6)
-    cols = np.concatenate([rng.choice(prob.index["X"].stop, size=8, replace=False), globals_, faces])
+    fe = np.arange(prob.index["F"].start, prob.index["F"].stop)             # the field-error knots
+    assert len(fe) == 15 * field
+    cols = np.concatenate([rng.choice(prob.index["X"].stop, size=8, replace=False), globals_, faces, fe])
     for name, (J, fun) in jacobians.items():
         for col in cols:
             h = 1e-6
@@ -149,6 +157,39 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels):
             wm[col] -= h
             fd = (fun(wp) - fun(wm)) / (2 * h)
             assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
+
+
+def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(short_case):
+    """With ``field_error_nT`` the readings see the model field plus the field error interpolated at each
+    interval's middle, and the prior terms are the Gauss-Markov process sampled at the knots."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 580.0)
+    settings = SmootherSettings(robust="l2", dipole="constant", bias="constant", sigma_torque_Nm=0.0,
+                                field_error_nT=30.0, field_error_correlation_s=200.0, field_error_knot_s=100.0)
+    layout = _layout(arc, truth, settings)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    assert model.n_field == 7
+    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
+    init = _truth_initial(arc, truth, layout, model)
+    f = 25.0 * np.random.default_rng(4).standard_normal((model.n_field, 3))
+    init.f_knots = f
+    p = sm._parameters(prob, arc, layout, model, settings, 1.0, init.k, sm.Prior())
+    _, E = (np.array(v).ravel() for v in prob.residual_fn(sm._pack(prob, init, init.k, model, layout.M), p))
+    # independent: the measurement model with the field error added in GCRF
+    interval = np.clip(np.searchsorted(layout.node_t_s, arc.t_s, side="right") - 1, 0, layout.M - 1)
+    mid = 0.5 * (layout.node_t_s[interval] + layout.node_t_s[interval + 1])
+    db = np.stack([np.interp(mid, model.field_knots_s, f[:, a]) for a in range(3)], axis=1)
+    idx = np.searchsorted(truth.t_s, arc.t_s - 1e-6)
+    b_body = att.rotate(truth.q[idx], arc.b_gcrf_nT + db)
+    y_model = 0.0431 * (b_body[np.arange(arc.n), arc.axis] + np.array([-12463.0, -9492.0, -10948.0])[arc.axis])
+    n = layout.M * layout.S                      # the readings' block of E: every slot, padding zero
+    assert np.sum(E[:n] ** 2) == pytest.approx(np.sum((arc.y - y_model) ** 2), rel=1e-5)
+    sd = 30.0 / np.sqrt(3.0)
+    phi = np.exp(-np.diff(model.field_knots_s) / 200.0)[:, None]           # 580 s in 6 spacings of 96.7 s
+    prior = np.concatenate([f[0] / sd, ((f[1:] - phi * f[:-1]) / (sd * np.sqrt(1 - phi ** 2))).ravel()])
+    # after the readings: the field error's terms (no other prior is on), then the (inactive) arrival cost
+    np.testing.assert_allclose(E[n:n + len(prior)], prior, rtol=1e-9)
+    assert not np.any(E[n + len(prior):])
 
 
 def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(short_case):

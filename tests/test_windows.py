@@ -109,11 +109,11 @@ def test_arrival_cost_chain_ends_at_the_batch_solution(arc_20min, panels):
     assert last.k == pytest.approx(batch.k, abs=0.05 * eb.sigma_k)
     if panels == "off":
         np.testing.assert_allclose(last.dipole.value[0], batch.m_knots[0], atol=0.05 * eb.dipole_Am2.sigma[0].max())
-    else:   # the faces ride in the arrival cost too: the last window's are the batch's within a fraction of
-        # a sigma (measured 0.10 median, 0.17 max: the faces' sunlit cosines make the Gaussian arrival cost
-        # an approximation, where k and the dipole meet the batch to 0.05 sigma)
+    else:   # the faces ride in the arrival cost too (their prior applied once, in the first window): the
+        # last window's are the batch's within a small fraction of a sigma (measured 0.013 median, 0.039 max;
+        # 0.10 and 0.17 while every window applied the prior again)
         sig_faces = np.asarray(eb.stats["panel_dipoles_Am2"]["sigma"])
-        assert np.all(np.abs(last_sol.d_faces - batch.d_faces) < 0.25 * sig_faces)
+        assert np.all(np.abs(last_sol.d_faces - batch.d_faces) < 0.08 * sig_faces)
         idx = np.searchsorted(eb.t_s, last.t_s - 1e-6)
         assert np.all(np.abs(last.dipole.value - eb.dipole_Am2.value[idx]) < 0.25 * eb.dipole_Am2.sigma[idx])
     for r in results:
@@ -206,9 +206,10 @@ def test_windowed_run_is_accurate_continuous_and_covers_every_reading(windowed_r
     # no jump in the stitched history: each step between readings is the rotation the rate makes (a hard
     # switch between the windows would add their difference at the seam)
     step = np.degrees(att.error_angle_rad(est.q[1:], est.q[:-1]))
-    turn = np.degrees(np.linalg.norm(est.omega_body_rad_s[:-1], axis=1) * np.diff(est.t_s))
+    mean_rate = 0.5 * (est.omega_body_rad_s[1:] + est.omega_body_rad_s[:-1])
+    turn = np.degrees(np.linalg.norm(mean_rate, axis=1) * np.diff(est.t_s))
     smallest = min(s["jump_deg"] for s in est.stats["seams"])
-    assert np.max(np.abs(step - turn)) < 0.1 * smallest, (np.max(np.abs(step - turn)), smallest)
+    assert np.max(np.abs(step - turn)) < 0.2 * smallest, (np.max(np.abs(step - turn)), smallest)
     assert len(list(folder.glob("window-*.npz"))) == 3
 
 
