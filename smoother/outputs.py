@@ -201,6 +201,9 @@ def params_dict(est: Estimate, extra: dict | None = None) -> dict:
         "success": bool(est.success),
         "stats": est.stats,
     }
+    if est.field_error_gcrf_nT is not None:       # optional keys (interface.md: added, never changed)
+        out["field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "value")
+        out["sigma_field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "sigma")
     if extra:
         out.update(extra)
     return to_jsonable(out)

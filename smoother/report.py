@@ -292,7 +292,7 @@ def make_report(case_path, out_dir=None, methods=DEFAULT_METHODS, rerun: bool = 
         _analyse(ctx, r)
 
     for fig_fn in (_fig_readings, _fig_residuals, _fig_cost, _fig_attitude, _fig_rates, _fig_bias, _fig_dipole,
-                   _fig_errors, _fig_windows, _fig_sun, _fig_counts):
+                   _fig_field_error, _fig_errors, _fig_windows, _fig_sun, _fig_counts):
         try:
             fig_fn(ctx)
         except Exception as exc:  # one broken figure must not lose the rest of the report
@@ -702,6 +702,19 @@ def _fig_dipole(ctx: _Context) -> None:
     _save(ctx, fig, "fig_dipole", "Dipole",
           "The residual dipole m (mA·m², torque m × B). The synthetic truth varies with the solar-panel "
           "currents; a constant estimate can only follow its mean.")
+
+
+def _fig_field_error(ctx: _Context) -> None:
+    """The field the IGRF misses, as estimated (only the methods that estimate it; no figure without)."""
+    if not any("field_error_gcrf_nT" in (r.params or {}) for r in _ok(ctx)):
+        return
+    fig = _fig_param(ctx, "field_error_gcrf_nT", "nT", "δB", "Field the IGRF misses, as estimated, GCRF axes "
+                     "(bands: ±1σ)")
+    _save(ctx, fig, "fig_field_error", "Field error",
+          "The field the IGRF model misses along the orbit (crust beyond degree 13, magnetospheric and "
+          "ionospheric currents), estimated with the attitude as a Gauss-Markov vector in GCRF "
+          "(`[smoother] field_error_nT` is its prior RMS). Where its band is as wide as the prior the readings "
+          "do not tell it apart from the attitude; the attitude's sigma includes that.")
 
 
 def _fig_errors(ctx: _Context) -> None:

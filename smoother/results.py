@@ -52,7 +52,8 @@ class Estimate:
       θ with ``q_est = q(θ) ⊗ q_true``; ``sigma_att_rad`` (N,) = sqrt(trace)
     - ``sigma_omega_rad_s`` (N, 3)
     - ``k`` and ``sigma_k`` (sensor units per nT)
-    - ``bias_nT``, ``dipole_Am2``: `ParameterSeries`
+    - ``bias_nT``, ``dipole_Am2``: `ParameterSeries`; ``field_error_gcrf_nT`` the estimated field the
+      IGRF misses (GCRF axes) when the method estimates it, else None
     - ``residual`` (N,) measured minus modelled reading, sensor units
     - ``sigma_meas`` the 1-sigma reading noise used (given or estimated)
     - ``status`` a solver status word; ``success`` whether the result is trusted
@@ -75,6 +76,7 @@ class Estimate:
     status: str
     success: bool
     stats: dict = field(default_factory=dict)
+    field_error_gcrf_nT: ParameterSeries | None = None
 
     @property
     def sigma_att_rad(self) -> np.ndarray:

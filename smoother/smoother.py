@@ -1356,10 +1356,11 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
     sd_kc = np.sqrt(np.maximum(np.diag(cov)[np.r_[ik, ic]], 1e-300))
     stats["k_offset_correlation_max"] = float(np.max(np.abs(cov[ik, ic]) / (sd_kc[0] * sd_kc[1:])))
+    field_series = None
     if sol.model.n_field:
         sf = np.sqrt(np.maximum(np.diag(cov)[ix["F"]], 0.0)).reshape(-1, 3) * FE_SCALE_NT
-        stats["field_error_nT"] = {"frame": "GCRF", "t_s": sol.model.field_knots_s.tolist(),
-                                   "value": sol.f_knots.tolist(), "sigma": sf.tolist()}
+        field_series = ParameterSeries(t_s=np.asarray(sol.model.field_knots_s, float), value=sol.f_knots.copy(),
+                                       sigma=sf, constant=False)
     if sol.model.n_faces:
         dip, faces = _dipole_with_faces(sol, cov, arc, arc.t_s[ridx], q)
         stats["panel_dipoles_Am2"] = faces
@@ -1372,7 +1373,7 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     return Estimate(method=method, epoch0=arc.epoch0, t_s=arc.t_s[ridx], q=att.continuous_sign(q),
                     omega_body_rad_s=xs[:, 4:], cov_att_rad2=cov_att[order], sigma_omega_rad_s=sig_w[order],
                     k=sol.k, sigma_k=sigma_k, bias_nT=bias_series, dipole_Am2=dip, residual=e, sigma_meas=sigma,
-                    status=sol.status, success=sol.success, stats=stats)
+                    status=sol.status, success=sol.success, stats=stats, field_error_gcrf_nT=field_series)
 
 
 @dataclass

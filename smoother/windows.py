@@ -144,6 +144,7 @@ class WindowResult:
     sigma_k: float
     bias: ParameterSeries
     dipole: ParameterSeries
+    field_error: ParameterSeries | None = None      # the field error, GCRF nT, when estimated
     # to rebuild the solution (warm start and arrival cost of the next window)
     w_opt: np.ndarray = field(repr=False, default=None)
     p_val: np.ndarray = field(repr=False, default=None)
@@ -171,6 +172,7 @@ def save_checkpoint(folder: Path, r: WindowResult, key: str) -> None:
                                                         "normals": [list(n) for n in r.model.normals]}}
     arrays = {"t_s": r.t_s, "q": r.q, "omega": r.omega, "cov_att": r.cov_att, "sigma_omega": r.sigma_omega,
               "residual": r.residual, **_series_arrays("bias", r.bias), **_series_arrays("dipole", r.dipole),
+              **(_series_arrays("field", r.field_error) if r.field_error is not None else {}),
               "meta": np.frombuffer(json.dumps(meta, default=float).encode(), dtype=np.uint8)}
     if r.w_opt is not None:
         arrays.update(w_opt=r.w_opt, p_val=r.p_val, dipole_knots=r.model.dipole_knots_s,
@@ -208,7 +210,9 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
                                     record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],
                                     cov_att=z["cov_att"], sigma_omega=z["sigma_omega"], residual=z["residual"],
                                     k=meta["k"], sigma_k=meta["sigma_k"], bias=_series_from(z, "bias"),
-                                    dipole=_series_from(z, "dipole"), w_opt=w_opt, p_val=p_val,
+                                    dipole=_series_from(z, "dipole"),
+                                    field_error=_series_from(z, "field") if "field_t" in z.files else None,
+                                    w_opt=w_opt, p_val=p_val,
                                     k_ref=meta["k_ref"], model=model, solver_stats=meta["solver_stats"]))
     return out
 
@@ -243,7 +247,7 @@ def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool,
     return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
-                        dipole=est.dipole_Am2, w_opt=sol.w_opt, p_val=sol.p_val,
+                        dipole=est.dipole_Am2, field_error=est.field_error_gcrf_nT, w_opt=sol.w_opt, p_val=sol.p_val,
                         k_ref=float(sol.k / sol.w_opt[sol.problem.index["k"]][0]), model=sol.model,
                         solver_stats={"status": sol.status, "success": sol.success,
                                       "iterations": sol.iterations, "solve_s": sol.solve_s})
@@ -543,7 +547,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
-    cores, records, seams, bias_parts, dipole_parts, k_rows = [], [], [], [], [], []
+    cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows = [], [], [], [], [], [], []
     last: WindowResult | None = None
     prev_sol: sm.Solution | None = None
 
@@ -581,6 +585,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
             b = min(r.window.core_stop_s, r.t_s[-1])
             bias_parts.append((r.bias, a, b))
             dipole_parts.append((r.dipole, a, b))
+            if r.field_error is not None:
+                field_parts.append((r.field_error, a, b))
             k_rows.append({"segment": r.window.segment, "window": r.window.index, "t_s": float(0.5 * (a + b)),
                            "k": r.k, "sigma_k": r.sigma_k})
         last = r
@@ -617,6 +623,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         emit(last)
     est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
                   t_all, len(done))
+    if field_parts:
+        est.field_error_gcrf_nT = _join_series(field_parts)
     est.stats["panels"] = settings.panels
     est.stats["panels_choice"] = panels_choice
     return est

@@ -247,6 +247,12 @@ def test_the_report_of_a_windowed_run_shows_windows_seams_and_events(windowed_ru
     html = make_report(case.path, out, methods=("smoother",))
     assert (out / "fig_windows.png").stat().st_size > 10_000
     assert "fig_windows" in html.read_text()
+    # the field error the windows estimated (the default), joined over the day like the bias, with sigma
+    params = json.loads((out / "smoother" / "params.json").read_text())
+    fe, sfe = params["field_error_gcrf_nT"], params["sigma_field_error_gcrf_nT"]
+    assert fe["t_s"][0] == pytest.approx(0.0) and fe["t_s"][-1] == pytest.approx(1200.0)
+    assert np.all(np.asarray(sfe["value"]) > 0) and np.all(np.asarray(sfe["value"]) < 30.0 / np.sqrt(3) + 1e-9)
+    assert (out / "fig_field_error.png").stat().st_size > 10_000 and "fig_field_error" in html.read_text()
 
 
 @pytest.mark.slow
