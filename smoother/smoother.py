@@ -1227,6 +1227,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         early = not last and L <= settings.rigid_stage_s
         rigid_stage = early or (white and settings.rigid_check)
         stage_settings = rigid_settings(settings) if rigid_stage else settings
+        if early:
+            # the field error joins past rigid_stage_s: a ~0.04-deg correction that matters for the final fit,
+            # not for the basin, and on a few minutes of data it mimics attitude (global-convergence draw 15,
+            # 0.22 deg/s: with it every 240-s stage diverged to Invalid_Number_Detected or its iteration limit)
+            stage_settings = dataclasses.replace(stage_settings, field_error_nT=0.0)
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         xn = None if prev is not None else \
@@ -1252,10 +1257,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin), or past
             # rigid_stage_s its fit is no longer white: the random walks take over from the last stage
             fallback = {"rigid_chi2_robust": chi2r, "rigid_status": sol.status, "rigid_solve_s": sol.solve_s}
-            model = make_model(settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, settings))
+            walk_settings = dataclasses.replace(settings, field_error_nT=0.0) if early else settings
+            model = make_model(walk_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, walk_settings))
             init = start_of(model)
-            st = settings if last else dataclasses.replace(settings, max_iter=min(settings.stage_max_iter,
-                                                                                  settings.max_iter))
+            st = walk_settings if last else dataclasses.replace(walk_settings, max_iter=min(
+                settings.stage_max_iter, settings.max_iter))
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
             chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
             rigid_stage = False
@@ -1280,8 +1286,14 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
 
 
 def robust_chi2(e_raw: np.ndarray, sigma: float, clip: float = 5.0) -> float:
-    """Chi-square per reading with each term clipped at ``clip²``, so a few outliers cannot fail a good fit."""
+    """Chi-square per reading with each term clipped at ``clip²``, so a few outliers cannot fail a good fit.
+
+    Infinite when a residual is not finite (IPOPT's ``Invalid_Number_Detected``): such a fit is the
+    worst, not one whose NaN compares false with every limit.
+    """
     r2 = (np.asarray(e_raw) / sigma) ** 2
+    if not np.all(np.isfinite(r2)):
+        return float("inf")
     return float(np.mean(np.minimum(r2, clip * clip)))
 
 
@@ -1618,6 +1630,9 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Es
     """The `Estimate` of a found solution, with its trust status and post-fit noise level."""
     sol = found.solution
     status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
+    if not np.all(np.isfinite(sol.w_opt)):
+        raise SmootherError(f"no usable solution: every start ended {status}; "
+                            + "; ".join(found.stats.get("events", [])[-2:]))
     est = to_estimate(sol, arc, sigma, method, dict(found.stats))
     est.success = bool(found.accepted and sol.success)
     est.status = status

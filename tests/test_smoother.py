@@ -520,3 +520,11 @@ def test_the_robust_kernel_is_accurate_and_smooth_at_tiny_residuals():
         assert e == pytest.approx(direct, rel=1e-10)
         h = 1e-6 * max(1.0, abs(x))
         assert de == pytest.approx((float(f(x + h)[0]) - float(f(x - h)[0])) / (2 * h), rel=1e-6)
+
+
+def test_a_fit_with_invalid_numbers_is_the_worst_not_one_that_passes_every_limit():
+    """IPOPT's Invalid_Number_Detected leaves NaN residuals: their chi-square must exceed any limit (a NaN
+    compares false with every limit, so a NaN stage was never abandoned: global-convergence draw 15)."""
+    assert sm.robust_chi2(np.array([0.5, np.nan, 1.0]), 1.0) == float("inf")
+    assert sm.robust_chi2(np.array([0.5, np.inf]), 1.0) == float("inf")
+    assert sm.robust_chi2(np.array([1.0, -1.0, 100.0]), 1.0) == pytest.approx((1 + 1 + 25) / 3)
