@@ -562,7 +562,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
-        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "xs": xs, **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
+        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "xs": xs,
+                 **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
@@ -1226,12 +1227,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         # rigid arc never pays for the walks' solves and the rigid refit
         early = not last and L <= settings.rigid_stage_s
         rigid_stage = early or (white and settings.rigid_check)
-        stage_settings = rigid_settings(settings) if rigid_stage else settings
-        if early:
-            # the field error joins past rigid_stage_s: a ~0.04-deg correction that matters for the final fit,
-            # not for the basin, and on a few minutes of data it mimics attitude (global-convergence draw 15,
-            # 0.22 deg/s: with it every 240-s stage diverged to Invalid_Number_Detected or its iteration limit)
-            stage_settings = dataclasses.replace(stage_settings, field_error_nT=0.0)
+        # the field error joins past rigid_stage_s: a ~0.04-deg correction that matters for the final fit,
+        # not for the basin, and on a few minutes of data it mimics attitude (global-convergence draw 15,
+        # 0.22 deg/s: with it every 240-s stage diverged to Invalid_Number_Detected or its iteration limit)
+        base = dataclasses.replace(settings, field_error_nT=0.0) if early else settings
+        stage_settings = rigid_settings(base) if rigid_stage else base
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         xn = None if prev is not None else \
@@ -1257,11 +1257,10 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin), or past
             # rigid_stage_s its fit is no longer white: the random walks take over from the last stage
             fallback = {"rigid_chi2_robust": chi2r, "rigid_status": sol.status, "rigid_solve_s": sol.solve_s}
-            walk_settings = dataclasses.replace(settings, field_error_nT=0.0) if early else settings
-            model = make_model(walk_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, walk_settings))
+            model = make_model(base, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, base))
             init = start_of(model)
-            st = walk_settings if last else dataclasses.replace(walk_settings, max_iter=min(
-                settings.stage_max_iter, settings.max_iter))
+            st = base if last else dataclasses.replace(base, max_iter=min(settings.stage_max_iter,
+                                                                          settings.max_iter))
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
             chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
             rigid_stage = False
@@ -1368,11 +1367,9 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
     sd_kc = np.sqrt(np.maximum(np.diag(cov)[np.r_[ik, ic]], 1e-300))
     stats["k_offset_correlation_max"] = float(np.max(np.abs(cov[ik, ic]) / (sd_kc[0] * sd_kc[1:])))
-    field_series = None
-    if sol.model.n_field:
-        sf = np.sqrt(np.maximum(np.diag(cov)[ix["F"]], 0.0)).reshape(-1, 3) * FE_SCALE_NT
-        field_series = ParameterSeries(t_s=np.asarray(sol.model.field_knots_s, float), value=sol.f_knots.copy(),
-                                       sigma=sf, constant=False)
+    iF = ix["F"]
+    field_series = (_param_series(sol.model.field_knots_s, sol.f_knots, cov[iF, iF] * FE_SCALE_NT ** 2, False)
+                    if sol.model.n_field else None)
     if sol.model.n_faces:
         dip, faces = _dipole_with_faces(sol, cov, arc, arc.t_s[ridx], q)
         stats["panel_dipoles_Am2"] = faces

@@ -471,7 +471,10 @@ def _blend(prev: WindowResult, cur: WindowResult, i: np.ndarray, j: np.ndarray) 
     q2 = q2 * np.where(np.sum(q1 * q2, axis=1) < 0, -1.0, 1.0)[:, None]
     rel = att.to_rotvec(att.multiply(q2, att.conjugate(q1)))        # q2 = exp(rel) q1
     q = att.multiply(att.from_rotvec(w[:, None] * rel), q1)
-    mix = lambda a, b: (1 - w).reshape((-1,) + (1,) * (a.ndim - 1)) * a + w.reshape((-1,) + (1,) * (a.ndim - 1)) * b
+    def mix(a, b):
+        wb = w.reshape((-1,) + (1,) * (a.ndim - 1))
+        return a + wb * (b - a)
+
     return (t, q, mix(prev.omega[i], cur.omega[j]), mix(prev.cov_att[i], cur.cov_att[j]),
             mix(prev.sigma_omega[i], cur.sigma_omega[j]), mix(prev.residual[i], cur.residual[j]))
 
@@ -621,17 +624,15 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     bar.close()
     if last is not None and last.accepted:
         emit(last)
-    est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source,
-                  t_all, len(done))
-    if field_parts:
-        est.field_error_gcrf_nT = _join_series(field_parts)
+    est = _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows, sigma,
+                  sigma_source, t_all, len(done))
     est.stats["panels"] = settings.panels
     est.stats["panels_choice"] = panels_choice
     return est
 
 
-def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_rows, sigma, sigma_source, t_all,
-            n_resumed) -> Estimate:
+def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows, sigma, sigma_source,
+            t_all, n_resumed) -> Estimate:
     events = [dict(e, segment=r["segment"], window=r["window"]) for r in records for e in r["events"]]
     n_ok = sum(r["accepted"] for r in records)
     if not cores:
@@ -657,4 +658,5 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, k_row
     return Estimate(method="smoother", epoch0=arc.epoch0, t_s=t, q=att.continuous_sign(q), omega_body_rad_s=om,
                     cov_att_rad2=cov, sigma_omega_rad_s=sw, k=last_ok["k"], sigma_k=last_ok["sigma_k"],
                     bias_nT=_join_series(bias_parts), dipole_Am2=_join_series(dipole_parts), residual=res,
-                    sigma_meas=sigma, status=status, success=n_ok > 0, stats=stats)
+                    sigma_meas=sigma, status=status, success=n_ok > 0, stats=stats,
+                    field_error_gcrf_nT=_join_series(field_parts) if field_parts else None)
