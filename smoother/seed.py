@@ -15,6 +15,7 @@ The published batch method (`de_batch`) is here too: DE over
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +61,7 @@ def step_grid(arc: Arc, step_s: float) -> Propagation:
 #: Propagators by (inertia, batch size, steps), least recently used dropped first.
 _PROPAGATORS: dict = {}
 _MAX_PROPAGATORS = 32
+_PROPAGATORS_LOCK = threading.Lock()
 
 
 def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
@@ -77,6 +79,11 @@ def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
     than serial (docs/design/smoother.md).
     """
     key = (tuple(np.ravel(inertia.J)), int(n), int(steps))
+    with _PROPAGATORS_LOCK:          # `in_threads` asks from several threads; build each shape once
+        return _propagator_locked(key, inertia, n, steps)
+
+
+def _propagator_locked(key, inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
     f = _PROPAGATORS.pop(key, None)
     if f is None:
         z = ca.SX.sym("z", 13)
@@ -118,6 +125,36 @@ def propagate(x0: np.ndarray, prop: Propagation, m_body_Am2: np.ndarray, inertia
     return out.reshape((steps + 1,) + batch + (7,))
 
 
+#: Fewest population members per thread worth a split (below it the threads' overhead wins).
+_MIN_ROWS_PER_THREAD = 16
+_POOL: dict = {}
+
+
+def in_threads(fn, z: np.ndarray) -> np.ndarray:
+    """``fn(z)`` of a batch z (P, ...) computed on row chunks in `smoother.eval_threads` threads.
+
+    Every member of a batch is independent (a propagation, its projection,
+    its cost), so the chunks give the same numbers as one call, in the same
+    order: deterministic.  CasADi's propagation and numpy's array operations
+    release the GIL; measured on the DE search of a 120-s sub-arc (340
+    members): one propagation 64 ms serial, 43 ms on two threads.
+    """
+    from .smoother import eval_threads
+
+    n = eval_threads()
+    rows = len(z)
+    n = min(n, rows // _MIN_ROWS_PER_THREAD)
+    if n <= 1:
+        return fn(z)
+    pool = _POOL.get(n)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _POOL[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="smoother-seed")
+    parts = np.array_split(np.arange(rows), n)
+    return np.concatenate(list(pool.map(lambda ix: fn(z[ix]), parts)), axis=0)
+
+
 def quaternions_at_readings(states: np.ndarray, prop: Propagation) -> np.ndarray:
     """Cubic-Hermite quaternions at the readings from boundary states (S+1, P, 7) -> (N, P, 4)."""
     h = np.diff(prop.t_s)[prop.left][:, None, None]
@@ -141,19 +178,21 @@ def fit_scale_offsets(b: np.ndarray, arc: Arc) -> tuple[np.ndarray, np.ndarray, 
     """Linear least squares of ``y = k b + c[axis]`` for each candidate, with k >= 0.
 
     b (P, N) -> k (P,), c (P, 3) sensor units, residual sum of squares (P,).
+    Each candidate's numbers are reduced along its own row only (no matrix
+    products, whose blocking depends on P), so a batch split into chunks
+    (`in_threads`) gives them to the last bit.
     """
-    onehot = arc.onehot()                           # (N, 3)
-    y = arc.y
-    nax = onehot.sum(0)                             # readings per axis
-    nax_safe = np.maximum(nax, 1)
+    y, axis = arc.y, arc.axis
+    masks = [axis == a for a in range(3)]
+    nax_safe = np.array([max(int(np.sum(mk)), 1) for mk in masks], dtype=float)
     # eliminate c per axis: c_a = mean_a(y - k b); then k from the centred data
-    yb = (onehot.T @ y) / nax_safe                  # (3,)
-    bb = (b @ onehot) / nax_safe                    # (P, 3)
-    y_c = y - onehot @ yb                           # (N,)
-    b_c = b - bb @ onehot.T                         # (P, N)
-    k = np.maximum((b_c @ y_c) / np.maximum(np.sum(b_c * b_c, axis=1), 1e-30), 0.0)
+    yb = np.array([np.sum(y[mk]) for mk in masks]) / nax_safe                         # (3,)
+    bb = np.stack([np.sum(b[:, mk], axis=1) for mk in masks], axis=1) / nax_safe      # (P, 3)
+    y_c = y - yb[axis]                                                                # (N,)
+    b_c = b - bb[:, axis]                                                             # (P, N)
+    k = np.maximum(np.sum(b_c * y_c[None, :], axis=1) / np.maximum(np.sum(b_c * b_c, axis=1), 1e-30), 0.0)
     c = yb[None, :] - k[:, None] * bb
-    res = y[None, :] - k[:, None] * b - c @ onehot.T
+    res = y[None, :] - k[:, None] * b - c[:, axis]
     return k, c, np.sum(res * res, axis=1)
 
 
@@ -216,14 +255,16 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     bounds = [(-np.pi, np.pi)] * 3 + [(-settings.max_rate_deg_s, settings.max_rate_deg_s)] * 3
     n_eval = 0
 
+    def rss(z: np.ndarray) -> np.ndarray:
+        x0, m = decode(np.concatenate([z, np.zeros((len(z), 3))], axis=1))
+        states = propagate(x0, prop, m, inertia)
+        return fit_scale_offsets(body_field_at_readings(states, prop, sub), sub)[2]
+
     def cost(zt: np.ndarray) -> np.ndarray:
         nonlocal n_eval
         z = np.atleast_2d(zt.T)
         n_eval += len(z)
-        z = np.concatenate([z, np.zeros((len(z), 3))], axis=1)
-        x0, m = decode(z)
-        states = propagate(x0, prop, m, inertia)
-        return fit_scale_offsets(body_field_at_readings(states, prop, sub), sub)[2]
+        return in_threads(rss, z)
 
     history: list[float] = []
 
@@ -301,10 +342,13 @@ def seed_from_candidate(z: np.ndarray, arc: Arc, inertia: dyn.Inertia, covered_s
 
 def _residuals(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia) -> np.ndarray:
     """Variable-projection residuals (P, N) of search vectors z (P, 9): k and c eliminated."""
-    x0, m = decode(z)
-    b = body_field_at_readings(propagate(x0, prop, m, inertia), prop, sub)
-    k, c, _ = fit_scale_offsets(b, sub)
-    return sub.y[None, :] - k[:, None] * b - c @ sub.onehot().T
+    def one(zc: np.ndarray) -> np.ndarray:
+        x0, m = decode(zc)
+        b = body_field_at_readings(propagate(x0, prop, m, inertia), prop, sub)
+        k, c, _ = fit_scale_offsets(b, sub)
+        return sub.y[None, :] - k[:, None] * b - c[:, sub.axis]
+
+    return in_threads(one, np.atleast_2d(z))
 
 
 def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, iterations: int = 25,
@@ -357,7 +401,6 @@ def de_batch(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=No
 
     t_start = time.perf_counter()
     prop = step_grid(arc, settings.step_s)
-    onehot = arc.onehot()
     bounds = [(-np.pi, np.pi)] * 3 + [(-settings.max_rate_deg_s, settings.max_rate_deg_s)] * 3 \
         + [(-3.0, 0.0)] + [(-60000.0, 60000.0)] * 3
 
@@ -367,13 +410,16 @@ def de_batch(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=No
         states = propagate(x0, prop, np.zeros((len(z), 3)), inertia)
         b = body_field_at_readings(states, prop, arc)
         k = 10.0 ** z[:, 6]
-        return k[:, None] * (b + z[:, 7:10] @ onehot.T), states
+        return k[:, None] * (b + z[:, 7:10][:, arc.axis]), states
 
     history: list[float] = []
 
-    def cost(zt):
-        yhat, _ = model(zt.T)
+    def phi(z):
+        yhat, _ = model(z)
         return np.sum((arc.y[None] - yhat) ** 2, axis=1)
+
+    def cost(zt):
+        return in_threads(phi, np.atleast_2d(zt.T))
 
     def callback(intermediate_result):
         history.append(float(intermediate_result.fun))

@@ -282,7 +282,22 @@ _SOLVERS: dict = {}
 MAX_CACHED_PROBLEMS = 8
 
 
+#: Interval functions by (inertia, S, P, normals): a continuation's stages share their slots and steps per
+#: interval (a 1-h arc's five stages: two shapes), each ~0.13 s to build.
+_INTERVALS: dict = {}
+
+
 def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:
+    """`_make_interval_functions`, built once per shape."""
+    key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals))
+    if key not in _INTERVALS:
+        while len(_INTERVALS) >= 4 * MAX_CACHED_PROBLEMS:
+            _INTERVALS.pop(next(iter(_INTERVALS)))
+        _INTERVALS[key] = _make_interval_functions(inertia, S, P, normals)
+    return _INTERVALS[key]
+
+
+def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:
     """One shooting interval: P RK4 steps from x0, and the states and residuals at its S slots.
 
     Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, h the
@@ -1194,11 +1209,14 @@ RATE_PROBE_STEP_S = 2.0
 
 def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, start: "Initial",
                  t_start_s: float, covered_s: float, sigma: float, dipole: str,
-                 prior: Prior | None = None, progress=None) -> tuple[Solution, list[dict]]:
+                 prior: Prior | None = None, progress=None, resolve=None) -> tuple[Solution, list[dict]]:
     """Solve on arcs growing from ``covered_s`` by doubling until the whole arc, each from the last.
 
     ``start`` holds the state at ``t_start_s`` (one node) and constant k, c, m.
-    Returns the final solution and a record per stage.
+    ``resolve``: settings -> settings, applied before the first stage that
+    fits the random-walk model (`PanelsChoice`: ``panels = "auto"`` is
+    decided only when a stage needs it).  Returns the final solution and a
+    record per stage.
     """
     stages = []
     L = max(covered_s, settings.shooting_interval_s)
@@ -1231,6 +1249,8 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         # not for the basin, and on a few minutes of data it mimics attitude (global-convergence draw 15,
         # 0.22 deg/s: with it every 240-s stage diverged to Invalid_Number_Detected or its iteration limit)
         base = dataclasses.replace(settings, field_error_nT=0.0) if early else settings
+        if not rigid_stage and resolve is not None:
+            base = resolve(base)
         stage_settings = rigid_settings(base) if rigid_stage else base
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
@@ -1257,6 +1277,8 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             # the 480-s stage hit its iteration limit at chi2/n 270-880 from a right 240-s basin), or past
             # rigid_stage_s its fit is no longer white: the random walks take over from the last stage
             fallback = {"rigid_chi2_robust": chi2r, "rigid_status": sol.status, "rigid_solve_s": sol.solve_s}
+            if resolve is not None:
+                base = resolve(base)
             model = make_model(base, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, base))
             init = start_of(model)
             st = base if last else dataclasses.replace(base, max_iter=min(settings.stage_max_iter,
@@ -1413,13 +1435,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     sd = seed_result if seed_result is not None else seedmod.search(arc, inertia, seed_settings, progress=progress)
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
-    panels_choice = None
-    if settings.panels == "auto":
-        settings, panels_choice = choose_panels(arc, inertia, settings, sd)
-        events.append(f"process model by the filter bank's innovation likelihood: "
-                      f"{'panels' if settings.panels == 'on' else 'walk'} (log-likelihood panels "
-                      f"{panels_choice['log_likelihood']['panels']:.1f}, walk "
-                      f"{panels_choice['log_likelihood']['walk']:.1f})")
+    chooser = PanelsChoice(arc, inertia, sd, events)
     best = None
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
@@ -1448,8 +1464,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             tried = 0
             cand = sd
         start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
+        chooser.seed = sd
         sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
-                                   dipole, progress=progress)
+                                   dipole, progress=progress, resolve=chooser)
+        settings = chooser(settings) if chooser.record is not None else settings
         chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
         whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
@@ -1495,9 +1513,12 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
         "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
-        "accepted": accepted, "model_choice": choice, "panels_choice": panels_choice,
+        "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record,
         "panels": settings.panels,
     }
+    if settings.panels == "auto":
+        events.append("process model not chosen (panels = \"auto\"): every stage fitted the rigid model, "
+                      "which has neither random walks nor faces")
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
@@ -1546,6 +1567,33 @@ def choose_panels(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sd
     use = ll["panels"] > ll["walk"]
     record = {"chosen": "panels" if use else "walk", "log_likelihood": ll, "wall_s": time.perf_counter() - t0}
     return dataclasses.replace(settings, panels="on" if use else "off"), record
+
+
+class PanelsChoice:
+    """``panels = "auto"`` resolved by `choose_panels` on first need, once per arc.
+
+    The filter bank's two runs cost ~2.6 s on a 1-h arc; an arc whose
+    continuation stays with the rigid model (no random walks, no faces) to
+    the end never needs them.  Called with settings, returns them with
+    ``panels`` resolved ("on"/"off"); ``record`` is the choice's record (None
+    until made); the choice's event is appended to ``events``.  ``seed`` is
+    the DE search the filters start from (the latest one when re-seeded).
+    """
+
+    def __init__(self, arc: Arc, inertia: dyn.Inertia, seed, events: list):
+        self.arc, self.inertia, self.seed, self.events = arc, inertia, seed, events
+        self.record: dict | None = None
+
+    def __call__(self, settings: SmootherSettings) -> SmootherSettings:
+        if settings.panels != "auto":
+            return settings
+        if self.record is None:
+            _, self.record = choose_panels(self.arc, self.inertia, settings, self.seed)
+            ll = self.record["log_likelihood"]
+            self.events.append(f"process model by the filter bank's innovation likelihood: "
+                               f"{self.record['chosen']} (log-likelihood panels {ll['panels']:.1f}, "
+                               f"walk {ll['walk']:.1f})")
+        return dataclasses.replace(settings, panels="on" if self.record["chosen"] == "panels" else "off")
 
 
 def rigid_settings(settings: SmootherSettings) -> SmootherSettings:

@@ -444,6 +444,27 @@ def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
     assert np.allclose(sd.propagate(x0[2:3], prop, m[2:3], inertia, tau[2:3])[:, 0], got[:, 2], rtol=0, atol=1e-13)
 
 
+def test_the_seeds_cost_split_over_threads_is_the_same_to_the_last_bit(short_case, monkeypatch):
+    """The DE population's cost evaluated in chunks on threads (`seed.in_threads`) equals one call exactly,
+    for every thread count: the run is the same whether a sweep runs it on one thread or `smoother run` on
+    two (a matrix product over the batch, whose blocking depends on its size, broke this by 1e-13)."""
+    from smoother import seed as sd
+
+    case, arc, _ = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    sub = arc.slice(arc.t_s[0], arc.t_s[0] + 120.0)
+    prop = sd.step_grid(sub, 2.0)
+    rng = np.random.default_rng(4)
+    z = np.hstack([rng.uniform(-1.0, 1.0, (101, 6)), 0.02 * rng.normal(size=(101, 3))])
+    got = {}
+    for n in ("1", "2", "3"):
+        monkeypatch.setenv("SMOOTHER_THREADS", n)
+        got[n] = sd._residuals(z, sub, prop, inertia)
+    assert np.array_equal(got["1"], got["2"]) and np.array_equal(got["1"], got["3"])
+    # and the chunks are those of a candidate alone
+    assert np.array_equal(sd._residuals(z[57:58], sub, prop, inertia)[0], got["1"][57])
+
+
 def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
     """200 s: the rotation about the field is barely determined (a 1-deg bound at 300 s in a quick study), and
     the tool says so; over 580 s it is pinned (0.04 deg at 600 s in the study) and no warning is given."""
