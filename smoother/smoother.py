@@ -700,6 +700,7 @@ class Solution:
     d_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     f_knots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # field error at its knots, nT
     root: np.ndarray | None = field(default=None, repr=False)     # `covariance_root`, once computed
+    linear: dict = field(default_factory=dict, repr=False)         # `linearisation`, once computed
 
 
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
@@ -919,11 +920,24 @@ def covariance_root(sol: Solution) -> np.ndarray:
     J is the Jacobian of the stacked residuals E (the readings' σ inside).
     """
     if sol.root is None:
-        prob = sol.problem
-        J = prob.jac_e(sol.w_opt, sol.p_val)
-        Z, _, _ = _reduced(prob, sol.w_opt, prob.jac_g(sol.w_opt, sol.p_val))
-        sol.root = Z @ _inverse_root(np.asarray(J @ Z))
+        lin = linearisation(sol)
+        sol.root = lin["Z"] @ _inverse_root(np.asarray(lin["J"] @ lin["Z"]))
     return sol.root
+
+
+def linearisation(sol: Solution) -> dict:
+    """The solution's Jacobians and null-space basis, computed once: J (of E), G, g, and Z, lu, dep (`_reduced`).
+
+    The covariance and the arrival cost both need them; the arrival cost's
+    weights (the late readings' zero) change neither G nor the other rows of J.
+    """
+    if not sol.linear:
+        prob = sol.problem
+        G = prob.jac_g(sol.w_opt, sol.p_val)
+        Z, lu, dep = _reduced(prob, sol.w_opt, G)
+        sol.linear.update(J=prob.jac_e(sol.w_opt, sol.p_val).tocsr(), G=G, Z=Z, lu=lu, dep=dep,
+                          g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
+    return sol.linear
 
 
 def covariance(sol: Solution) -> np.ndarray:
@@ -1163,22 +1177,25 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     Returns the `Prior` and the covariance (`z0_size`, same) of z in physical units.
     """
     prob = sol.problem
-    p = sol.p_val.copy()
-    w_sl = _p_slice(prob, "w")
     late = (sol.layout.slot_t_s >= t_s - 1e-9).ravel()        # the (S, M) F-order vec = (M, S) C-order
-    p[w_sl][late] = 0.0
-    J = prob.jac_e(sol.w_opt, p)
-    _, E = prob.residual_fn(sol.w_opt, p)
-    G = prob.jac_g(sol.w_opt, p)
-    g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
+    # with a reading's weight zero its residual and its row of J are exactly zero (e = w (y - ŷ), and the
+    # robust root's derivative at 0 is finite): the same as re-evaluating with the weights changed
+    # (test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution re-evaluates), without a
+    # second evaluation of J, G and g
+    lin = linearisation(sol)
+    keep = np.ones(lin["J"].shape[0])
+    keep[np.flatnonzero(late)] = 0.0
+    J = sp.diags(keep) @ lin["J"]
+    _, E = prob.residual_fn(sol.w_opt, sol.p_val)
+    E = np.asarray(E).ravel() * keep
+    g, Z, lu, dep = lin["g"], lin["Z"], lin["lu"], lin["dep"]
     # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular
     # solution of G dw = -g on the dependent unknowns, then the least-squares step along Z
-    Z, lu, dep = _reduced(prob, sol.w_opt, G)
     dw = np.zeros(prob.n_w)
     dw[dep] = lu.solve(-g)
     JZ = np.asarray(J @ Z)
     R = _inverse_root(JZ)
-    step = dw - Z @ (R @ (R.T @ (JZ.T @ (np.asarray(E).ravel() + J @ dw))))
+    step = dw - Z @ (R @ (R.T @ (JZ.T @ (E + J @ dw))))
     A = _z0_map(sol, t_s)
     AS = A @ (Z @ R)
     cov = AS @ AS.T
