@@ -36,6 +36,11 @@ WEAK_SIGMA_DEG = 1.0
 WEAK_FRACTION = 0.10
 #: |correlation| of k with an offset above which k and ΔB are reported as not separately determined.
 K_OFFSET_CORRELATION_LIMIT = 0.99
+#: Arc length (s) from which a weak attitude is not the arc's shortness: twice the 600 s that pinned the
+#: reference spacecraft to 0.04 deg.  Past it the rotation about the field direction rides on the modelled
+#: torques alone, and the linearised sigma can be far too small (varied-missions sweep, a near-spherical
+#: 1U whose dipole swings it like a compass needle: 2.5 deg claimed, 113 deg off, white residuals).
+LONG_ARC_S = 1200.0
 
 
 def assess(est: Estimate, arc: Arc, weak_sigma_deg: float = WEAK_SIGMA_DEG) -> dict:
@@ -80,5 +85,11 @@ def assess(est: Estimate, arc: Arc, weak_sigma_deg: float = WEAK_SIGMA_DEG) -> d
     if corr is not None and corr > K_OFFSET_CORRELATION_LIMIT:
         parts.append(f"k and the offsets are {corr:.3f} correlated (k and the bias are not separately determined)")
     if parts:
-        out["warning"] = "; ".join(parts) + "; a longer arc would pin them"
+        if weak_arc and arc.duration_s >= LONG_ARC_S:
+            tail = (f"; over {arc.duration_s / 60:.0f} min the rotation about the field is carried only by the "
+                    f"modelled torques: the sigma is a linearised bound, and attitudes far from this one may fit "
+                    f"the readings as well")
+        else:
+            tail = "; a longer arc would pin them"
+        out["warning"] = "; ".join(parts) + tail
     return out

@@ -465,7 +465,7 @@ def test_the_seeds_cost_split_over_threads_is_the_same_to_the_last_bit(short_cas
     assert np.array_equal(sd._residuals(z[57:58], sub, prop, inertia)[0], got["1"][57])
 
 
-def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
+def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, monkeypatch):
     """200 s: the rotation about the field is barely determined (a 1-deg bound at 300 s in a quick study), and
     the tool says so; over 580 s it is pinned (0.04 deg at 600 s in the study) and no warning is given."""
     from smoother.observability import assess
@@ -487,6 +487,13 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case):
     short, sub = out[SHORT_SPAN]
     obs = assess(short, sub)
     assert obs["verdict"] == "weakly determined" and obs["warning"], obs
+    assert obs["warning"].endswith("a longer arc would pin them")
+    # past LONG_ARC_S the arc's length is not the reason: the warning says what the sigma then is
+    from smoother import observability
+
+    monkeypatch.setattr(observability, "LONG_ARC_S", 100.0)
+    long_obs = assess(short, sub)
+    assert "carried only by the modelled torques" in long_obs["warning"], long_obs
     assert obs["weak_axis_sigma_deg"]["median"] > 1.0
     assert obs["weak_axis_to_field_deg"] < 30.0          # the weak axis is the body field direction
     assert short.stats["k_offset_correlation_max"] > 0.99 and "correlated" in obs["warning"]   # 0.997 measured
