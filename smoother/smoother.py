@@ -549,7 +549,11 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     nlp = {"x": wfull, "p": pvec, "f": f, "g": g}
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
             "ipopt.tol": IPOPT_TOL, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
-            "ipopt.linear_solver": "mumps", "error_on_fail": False}
+            "ipopt.linear_solver": "mumps", "error_on_fail": False,
+            # a trial step that makes the dynamics NaN is IPOPT's to cut back (and a stage that ends so says
+            # Invalid_Number_Detected in its record); CasADi's one-line warning per such evaluation only
+            # cluttered the terminal (dozens on a light spacecraft's arc)
+            "show_eval_warnings": False}
     if settings.hessian == "gauss-newton":
         J = ca.jacobian(E, wfull)
         sig = ca.MX.sym("lam_f")
