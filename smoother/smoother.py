@@ -1457,6 +1457,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
     chooser = PanelsChoice(arc, inertia, sd, events)
+    white_fits: list = []        # (attempt, node quaternions, robust chi2/n) of every whole-arc fit that was white
     best = None
     tried = 0
     for attempt in range(settings.max_reseeds + 1):
@@ -1493,6 +1494,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
                          "status": sol.status, "stages": stages, "whole_arc": whole})
+        n_read = int(np.sum(sol.layout.reading >= 0))
+        if whole and chi2r <= white_limit(n_read):
+            white_fits.append((attempt, sol.x_nodes[:, :4].copy(), chi2r))
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
         rank = (not whole, not sol.success, chi2r)
         if best is None or rank < best[2]:
@@ -1537,6 +1541,14 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record,
         "panels": settings.panels,
     }
+    ambiguity = distinct_white_fits(white_fits, sol.x_nodes[:, :4]) if accepted else None
+    if ambiguity is not None:
+        stats["ambiguity"] = ambiguity
+        stats.setdefault("warnings", []).append(
+            f"the readings do not single out this attitude: the fit from seed candidate {ambiguity['candidate']} "
+            f"was white noise as well (robust chi2/n {ambiguity['chi2_robust']:.4g} against "
+            f"{chi2r:.4g}) and lies {ambiguity['rms_deg']:.3g} deg RMS from it (max {ambiguity['max_deg']:.3g}); "
+            f"the sigma describes only the neighbourhood of the answer")
     if settings.panels == "auto":
         events.append("process model not chosen (panels = \"auto\"): every stage fitted the rigid model, "
                       "which has neither random walks nor faces")
@@ -1544,6 +1556,32 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+#: Two white fits of one arc whose node attitudes differ by more than this RMS (deg) are distinct answers.
+AMBIGUOUS_RMS_DEG = 5.0
+
+
+def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
+    """The white fit farthest from the answer when it differs by more than `AMBIGUOUS_RMS_DEG` RMS, else None.
+
+    ``white_fits``: (attempt, node quaternions (M+1, 4), robust chi2/n) of every start whose whole-arc fit
+    passed for white noise, converged or not (the answer is one of them); ``q_answer`` its node quaternions.
+    A start rejected only because IPOPT hit its iteration limit can still fit the readings as well as the
+    answer far from it: the varied-missions sweep's 3U at 0.23 deg/s (draw 3) was accepted 41 deg RMS off
+    the truth with a 1.3-deg sigma after such a start (robust chi2/n 1.021 against 1.018).  Costs no solve.
+    """
+    far = None
+    for attempt, q, chi2r in white_fits:
+        if q.shape != q_answer.shape:
+            continue
+        ang = np.degrees(att.error_angle_rad(q / np.linalg.norm(q, axis=1, keepdims=True),
+                                             q_answer / np.linalg.norm(q_answer, axis=1, keepdims=True)))
+        rms = float(np.sqrt(np.mean(ang ** 2)))
+        if rms > AMBIGUOUS_RMS_DEG and (far is None or rms > far["rms_deg"]):
+            far = {"candidate": int(attempt), "rms_deg": rms, "max_deg": float(ang.max()),
+                   "chi2_robust": float(chi2r)}
+    return far
 
 
 #: A polished seed candidate whose RMS on the sub-arc exceeds this many reading sigmas is not worth a solve
@@ -1696,6 +1734,10 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Es
     """The `Estimate` of a found solution, with its trust status and post-fit noise level."""
     sol = found.solution
     status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
+    amb = found.stats.get("ambiguity")
+    if found.accepted and amb:
+        # not a confident answer: say so where a reader looks first (params.json's status, the AEM's comment)
+        status += f" (ambiguous: another white fit {amb['rms_deg']:.3g} deg RMS away)"
     if not np.all(np.isfinite(sol.w_opt)):
         raise SmootherError(f"no usable solution: every start ended {status}; "
                             + "; ".join(found.stats.get("events", [])[-2:]))

@@ -254,6 +254,23 @@ def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
     assert "rigid_status" not in est.stats["model_choice"]
 
 
+def test_two_white_fits_far_apart_are_reported_as_an_ambiguous_answer():
+    """A start rejected only for its iteration limit whose fit was as white as the answer's, 10 deg away, is
+    reported (the answer would otherwise claim its local sigma); 2 deg away, or the answer itself, is not."""
+    rng = np.random.default_rng(5)
+    q = att.from_rotvec(rng.normal(size=(30, 3)))
+
+    def turned(deg):
+        axis = rng.normal(size=(30, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        return att.multiply(att.from_rotvec(np.radians(deg) * axis), q)
+
+    far = sm.distinct_white_fits([(0, turned(10.0), 1.02), (1, q, 1.01)], q)
+    assert far is not None and far["candidate"] == 0 and far["rms_deg"] == pytest.approx(10.0, abs=1e-6)
+    assert sm.distinct_white_fits([(0, turned(2.0), 1.02), (1, -q, 1.01)], q) is None   # -q: the same attitude
+    assert sm.distinct_white_fits([], q) is None
+
+
 def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     """Only a converged rigid stage above its white-noise limit 1 + 4 sqrt(2/n) refutes the rigid model."""
     def stage(L, n, chi2, model="rigid", status="Solve_Succeeded"):
