@@ -239,6 +239,21 @@ def _groups_of(res: SweepResults, p: dict, rows: list):
     return xs, None, groups, False
 
 
+def _short_label(label: str, width: int = 22) -> str:
+    """A tick label that fits: a TLE pair by its inclination and mean motion, anything else cut at ``width``."""
+    tok = label.split()
+    if len(tok) > 10 and tok[0] == "1" and tok[1][:5].isdigit():
+        sat = tok[1][:5]
+        later = [i for i, t in enumerate(tok) if t == sat]
+        if later and later[-1] + 6 < len(tok) + 1 and tok[later[-1] - 1] == "2":
+            j = later[-1]
+            try:
+                return f"i {float(tok[j + 1]):.1f} deg, {float(tok[j + 6][:11]):.2f}/day"
+            except (ValueError, IndexError):
+                pass
+    return label if len(label) <= width else label[:width - 1] + "…"
+
+
 def _vector_cell(v) -> str:
     return " ".join(repr(float(x)) for x in v) if isinstance(v, list) else ("true" if v else "false")
 
@@ -281,7 +296,8 @@ def _fig_parameter(page: _Page, p: dict) -> None:
     ax_c.set_xlabel(_label(p) + (" (Monte Carlo, binned: median of each bin)" if p["section"] == "monte_carlo"
                                  and labels is None else ""))
     if labels is not None:
-        ax_c.set_xticks(xs, labels)
+        short = [_short_label(lab) for lab in labels]
+        ax_c.set_xticks(xs, short, fontsize=8 if max(len(t) for t in short) > 12 else None)
     elif log_x:
         ax_c.set_xscale("log")
         ax_c.set_xticks(xs, [f"{v:g}" for v in xs])

@@ -354,3 +354,16 @@ def test_every_named_parameter_is_documented():
     for name in PARAMETERS:
         assert f"`{name}`" in doc, name
     assert "dask-jobqueue" in doc
+
+
+def test_long_category_labels_are_shortened_for_the_figures():
+    """A TLE pair (the varied-missions sweep's orbit choice) is labelled by its inclination and mean motion;
+    any other long category is cut, a short one kept."""
+    from smoother.sweep_report import _short_label
+
+    tle = ("1 57192U          24061.87562790  .00006122  00000-0  41742-3 0    06 "
+           "2 57192  51.6400  40.0000 0012000  80.0000 235.0344 15.48881812    04")
+    assert _short_label(tle) == "i 51.6 deg, 15.49/day"
+    assert _short_label("round-robin") == "round-robin"
+    cut = _short_label("0.0024 0.0022 0.0020 0.0001 0.0002")
+    assert len(cut) == 22 and cut.endswith("…")
