@@ -930,16 +930,15 @@ def covariance_root(sol: Solution) -> np.ndarray:
 
 
 def linearisation(sol: Solution) -> dict:
-    """The solution's Jacobians and null-space basis, computed once: J (of E), G, g, and Z, lu, dep (`_reduced`).
+    """The solution's linearisation, computed once: J (of E), the constraints g, and Z, lu, dep (`_reduced` of G).
 
     The covariance and the arrival cost both need them; the arrival cost's
     weights (the late readings' zero) change neither G nor the other rows of J.
     """
     if not sol.linear:
         prob = sol.problem
-        G = prob.jac_g(sol.w_opt, sol.p_val)
-        Z, lu, dep = _reduced(prob, sol.w_opt, G)
-        sol.linear.update(J=prob.jac_e(sol.w_opt, sol.p_val).tocsr(), G=G, Z=Z, lu=lu, dep=dep,
+        Z, lu, dep = _reduced(prob, sol.w_opt, prob.jac_g(sol.w_opt, sol.p_val))
+        sol.linear.update(J=prob.jac_e(sol.w_opt, sol.p_val).tocsr(), Z=Z, lu=lu, dep=dep,
                           g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
     return sol.linear
 
@@ -1490,12 +1489,12 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
                                    dipole, progress=progress, resolve=chooser)
         settings = chooser(settings) if chooser.record is not None else settings
-        chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+        has = sol.layout.reading >= 0
+        chi2r = robust_chi2(sol.e_raw[has], sigma)
         whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
                          "status": sol.status, "stages": stages, "whole_arc": whole})
-        n_read = int(np.sum(sol.layout.reading >= 0))
-        if whole and chi2r <= white_limit(n_read):
+        if whole and chi2r <= white_limit(int(np.sum(has))):
             white_fits.append((attempt, sol.x_nodes[:, :4].copy(), chi2r))
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
         rank = (not whole, not sol.success, chi2r)

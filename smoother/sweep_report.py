@@ -242,15 +242,14 @@ def _groups_of(res: SweepResults, p: dict, rows: list):
 def _short_label(label: str, width: int = 22) -> str:
     """A tick label that fits: a TLE pair by its inclination and mean motion, anything else cut at ``width``."""
     tok = label.split()
-    if len(tok) > 10 and tok[0] == "1" and tok[1][:5].isdigit():
-        sat = tok[1][:5]
-        later = [i for i, t in enumerate(tok) if t == sat]
-        if later and later[-1] + 6 < len(tok) + 1 and tok[later[-1] - 1] == "2":
-            j = later[-1]
-            try:
-                return f"i {float(tok[j + 1]):.1f} deg, {float(tok[j + 6][:11]):.2f}/day"
-            except (ValueError, IndexError):
-                pass
+    if len(tok) > 10 and tok[0] == "1":
+        # line 2: "2 <satnum> <inclination> <RAAN> <eccentricity> <perigee> <mean anomaly> <mean motion>..."
+        for j in range(2, len(tok) - 7):
+            if tok[j] == "2" and tok[j + 1] == tok[1][:5]:
+                try:
+                    return f"i {float(tok[j + 2]):.1f} deg, {float(tok[j + 7][:11]):.2f}/day"
+                except ValueError:
+                    break
     return label if len(label) <= width else label[:width - 1] + "…"
 
 

@@ -505,15 +505,15 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, mon
     obs = assess(short, sub)
     assert obs["verdict"] == "weakly determined" and obs["warning"], obs
     assert obs["warning"].endswith("a longer arc would pin them")
+    assert obs["weak_axis_sigma_deg"]["median"] > 1.0
+    assert obs["weak_axis_to_field_deg"] < 30.0          # the weak axis is the body field direction
+    assert short.stats["k_offset_correlation_max"] > 0.99 and "correlated" in obs["warning"]   # 0.997 measured
     # past LONG_ARC_S the arc's length is not the reason: the warning says what the sigma then is
     from smoother import observability
 
     monkeypatch.setattr(observability, "LONG_ARC_S", 100.0)
     long_obs = assess(short, sub)
     assert "carried only by the modelled torques" in long_obs["warning"], long_obs
-    assert obs["weak_axis_sigma_deg"]["median"] > 1.0
-    assert obs["weak_axis_to_field_deg"] < 30.0          # the weak axis is the body field direction
-    assert short.stats["k_offset_correlation_max"] > 0.99 and "correlated" in obs["warning"]   # 0.997 measured
     long_, sub = out[580.0]
     obs = assess(long_, sub)
     assert obs["verdict"] == "well determined" and obs["warning"] is None, obs
