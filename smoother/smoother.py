@@ -245,19 +245,20 @@ class _Problem:
 
     def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix:
         sym = self.symbols
+        n_lifted = int(sym["wfull"].shape[0])
         if name not in self._lazy:
             if name == "e" and "J_E" in sym:           # the Gauss-Newton Hessian's Jacobian, already derived
                 jac = sym["J_E"]
             elif name == "g":                          # the solver's own constraint Jacobian (its first rows)
-                _, jac_all = self.solver.get_function("nlp_jac_g")(sym["wfull"], sym["p"])
-                jac = jac_all[:self.n_g, :]
+                _, jac_all = self.solver.get_function("nlp_jac_g")(sym["x"], sym["p"])
+                jac = jac_all[:self.n_g, :n_lifted]
             else:
                 jac = ca.jacobian({"e": sym["E"], "xs": ca.vec(sym["xs"])}[name], sym["wfull"])
-            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["wfull"], sym["p"]], [jac])
+            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["x"], sym["p"]], [jac])
         if "expand" not in self._lazy:
             self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
                                                [ca.jacobian(sym["wfull_of_w"], sym["w"])])
-        wf = self.expand_fn(w, p)
+        wf = self.expand_fn(w, p)           # the solver's vector: w, its copies, the lifted residuals
         Jf = sp.csc_matrix(self._lazy[name](wf, p).sparse())
         D = sp.csc_matrix(self._lazy["expand"](w, p).sparse())
         return (Jf @ D).tocsc()
@@ -423,7 +424,7 @@ IPOPT_TOL = 1e-6
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
            settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
-           normals: tuple = (), nfe: int = 0) -> _Problem:
+           normals: tuple = (), nfe: int = 0, lifted_residuals: bool = False) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -516,6 +517,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     r_norm = ca.vec(e_raw) / P["sigma"]
     e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
     e_terms = [e_read]
+    n_read = int(e_read.shape[0])
     if nc > 1:
         e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
     accel = dipole_densities(settings)[1] > 0
@@ -541,12 +543,26 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
-    f = 0.5 * ca.sumsqr(E)
+    E_prior = ca.vertcat(*e_terms[1:])
     g_cont = ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:])
     g_norm = ca.sumsqr(X[:4, 0]) - 1.0
     g_core = ca.vertcat(g_cont, g_norm)
-    g = ca.vertcat(g_core, g_lift)
-    nlp = {"x": wfull, "p": pvec, "f": f, "g": g}
+    if lifted_residuals:
+        # the readings' residuals lifted too: R (one per slot) tied by R = e_read, the objective
+        # ½|R|² + ½|E_prior|² with E_prior linear in w.  The Gauss-Newton Hessian is then I on R plus the
+        # priors' constant JᵀJ, no derivative of the dynamics in it: an IPOPT iteration differentiates the
+        # intervals once (jac_g) instead of twice (jac_g and the Hessian's J).  The same Gauss-Newton steps,
+        # but IPOPT's filter also counts R's mismatch after a long step and cuts such steps short: for
+        # warm starts only (docs/design/smoother.md)
+        R = ca.MX.sym("R", n_read)
+        x_nlp = ca.vertcat(wfull, R)
+        f = 0.5 * ca.sumsqr(R) + 0.5 * ca.sumsqr(E_prior)
+        g = ca.vertcat(g_core, g_lift, R - e_read)
+    else:
+        x_nlp = wfull
+        f = 0.5 * ca.sumsqr(E)
+        g = ca.vertcat(g_core, g_lift)
+    nlp = {"x": x_nlp, "p": pvec, "f": f, "g": g}
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
             "ipopt.tol": IPOPT_TOL, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
             "ipopt.linear_solver": "mumps", "error_on_fail": False,
@@ -554,12 +570,17 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
             # Invalid_Number_Detected in its record); CasADi's one-line warning per such evaluation only
             # cluttered the terminal (dozens on a light spacecraft's arc)
             "show_eval_warnings": False}
+    J = None
     if settings.hessian == "gauss-newton":
-        J = ca.jacobian(E, wfull)
         sig = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", g.shape[0])
-        H = ca.triu(sig * ca.mtimes(J.T, J))
-        opts["hess_lag"] = ca.Function("nlp_hess_l", [wfull, pvec, sig, lam_g], [H],
+        if lifted_residuals:
+            Jp = ca.jacobian(E_prior, wfull)
+            H = ca.triu(sig * ca.diagcat(ca.mtimes(Jp.T, Jp), ca.MX.eye(n_read)))
+        else:
+            J = ca.jacobian(E, wfull)
+            H = ca.triu(sig * ca.mtimes(J.T, J))
+        opts["hess_lag"] = ca.Function("nlp_hess_l", [x_nlp, pvec, sig, lam_g], [H],
                                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     history: list = []
     solver = ca.nlpsol("smoother", "ipopt", nlp, opts)
@@ -570,10 +591,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         index[name] = slice(o, o + size)
         o += size
     # functions of the unlifted w: the copies substituted by what they equal
-    core = ca.Function("core", [wfull, pvec], [ca.vec(e_raw), E, xs, g_core])
+    core = ca.Function("core", [wfull, pvec], [ca.vec(e_raw), E, xs, g_core, e_read])
     wfull_of_w = ca.vertcat(wvec, lifted_of_w)
-    expand = ca.Function("expand", [wvec, pvec], [wfull_of_w])
-    e_u, E_u, xs_u, g_u = core(wfull_of_w, pvec)
+    e_u, E_u, xs_u, g_u, r_u = core(wfull_of_w, pvec)
+    expand = ca.Function("expand", [wvec, pvec], [ca.vertcat(wfull_of_w, r_u) if lifted_residuals else wfull_of_w])
     prob = _Problem(
         solver=solver, n_w=int(wvec.shape[0]), n_g=int(g_core.shape[0]), index=index,
         residual_fn=ca.Function("residual", [wvec, pvec], [e_u, E_u]),
@@ -581,22 +602,23 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
-        symbols={"w": wvec, "p": pvec, "wfull": wfull, "wfull_of_w": wfull_of_w, "E": E, "xs": xs,
-                 **({"J_E": J} if settings.hessian == "gauss-newton" else {})},
+        symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E, "xs": xs,
+                 **({"J_E": J} if J is not None else {})},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
     return prob
 
 
-def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: SmootherSettings) -> _Problem:
-    """The built NLP of this shape, from the cache or newly built."""
+def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: SmootherSettings,
+                lifted_residuals: bool = False) -> _Problem:
+    """The built NLP of this shape (and formulation, `_build`), from the cache or newly built."""
     dipole_on = model.dipole != "none"
     nm = len(model.dipole_knots_s) if dipole_on else 0
     threads = eval_threads()
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
            settings.robust, settings.hessian, settings.max_iter, dipole_on, threads, model.normals,
-           dipole_densities(settings)[1] > 0, model.n_field)
+           dipole_densities(settings)[1] > 0, model.n_field, lifted_residuals)
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
     if key in _SOLVERS:
@@ -606,7 +628,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
             _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
                                settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals,
-                               nfe=model.n_field)
+                               nfe=model.n_field, lifted_residuals=lifted_residuals)
     return _SOLVERS[key]
 
 
@@ -821,11 +843,15 @@ def _pack(prob: _Problem, init: Initial, k_ref: float, model: Model, M: int) -> 
 
 
 def solve(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, model: Model, init: Initial,
-          sigma: float, prior: Prior | None = None, layout: Layout | None = None) -> Solution:
-    """Solve the NLP of one arc from ``init`` (states at the layout's nodes)."""
+          sigma: float, prior: Prior | None = None, layout: Layout | None = None, warm: bool = False) -> Solution:
+    """Solve the NLP of one arc from ``init`` (states at the layout's nodes).
+
+    ``warm``: ``init`` is a previous solution's trajectory, near the answer (a window's warm start): the
+    NLP with the readings' residuals lifted, a third faster per iteration (`_build`).
+    """
     layout = layout or make_layout(arc.t_s, settings.shooting_interval_s,
                                    with_step_for(settings, init.x_nodes).max_step_s)
-    prob = get_problem(inertia, layout, model, settings)
+    prob = get_problem(inertia, layout, model, settings, lifted_residuals=warm)
     k_ref = float(init.k)
     prior = prior or Prior()
     p = _parameters(prob, arc, layout, model, settings, sigma, k_ref, prior)

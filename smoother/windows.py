@@ -379,10 +379,11 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
                 st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
                 cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia,
                                                                        settings.max_step_s),
-                               sigma, prior=prior, layout=lay)
+                               sigma, prior=prior, layout=lay, warm=True)
                 stages.append({"stop_s": float(stop), "status": cur.status, "iterations": cur.iterations})
             init = sm.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
-            return sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout), stages
+            return sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout,
+                            warm=True), stages
 
         def troubles(sol):
             chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
@@ -402,7 +403,7 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         record["filter_s"] = time.perf_counter() - t_f
         if track is not None:
             init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s, track=track)
-            sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout)
+            sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout, warm=True)
             record["warm"], record["stages"] = "filter", []
             chi2r, a2, dof, trouble = troubles(sol)
             if trouble:

@@ -109,11 +109,12 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
 
 
-@pytest.mark.parametrize("knotted, panels, field", [(False, False, False), (True, False, False), (True, True, False),
-                                                   (True, False, True)],
+@pytest.mark.parametrize("knotted, panels, field, lifted",
+                         [(False, False, False, False), (True, False, False, False), (True, True, False, False),
+                          (True, False, True, False), (True, True, True, True)],
                          ids=["constant", "knotted-bias-and-dipole", "knotted-with-panel-faces",
-                              "knotted-with-field-error"])
-def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, field):
+                              "knotted-with-field-error", "all-with-lifted-residuals"])
+def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, field, lifted):
     """Residual, constraint and slot-state Jacobians (chained through the lifted copies) against central differences."""
     case, arc, truth = short_case
     if knotted:
@@ -126,7 +127,7 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
     layout = _layout(sub, truth, settings)
     model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], settings.dipole)
     assert (len(model.dipole_knots_s) > 2 and len(model.bias_knots_s) > 2) == knotted
-    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
+    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings, lifted_residuals=lifted)
     init = _truth_initial(sub, truth, layout, model)
     if panels:
         init.d_faces = 0.01 * np.random.default_rng(2).standard_normal((model.n_faces, 3))
@@ -157,6 +158,29 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
             wm[col] -= h
             fd = (fun(wp) - fun(wm)) / (2 * h)
             assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
+
+
+def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
+    """The warm-start formulation (the readings' residuals lifted into the unknowns, `_build`) reaches the
+    same optimum as the plain one from the same near-truth start, with its lifted residuals equal to the
+    readings' at the end, and the same covariance."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 400.0)
+    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
+    layout = _layout(arc, truth, settings)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
+    init = _truth_initial(arc, truth, layout, model)
+    init.x_nodes = init.x_nodes + 1e-3 * np.random.default_rng(5).standard_normal(init.x_nodes.shape)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    plain = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout)
+    lifted = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout, warm=True)
+    assert plain.success and lifted.success
+    assert lifted.problem is not plain.problem
+    assert lifted.problem.solver.size1_in(0) == plain.problem.solver.size1_in(0) + layout.M * layout.S
+    d = np.sqrt(np.diag(sm.covariance(plain)))
+    assert np.max(np.abs(lifted.w_opt - plain.w_opt) / d) < 1e-3
+    assert lifted.cost == pytest.approx(plain.cost, rel=1e-8)
+    np.testing.assert_allclose(np.sqrt(np.diag(sm.covariance(lifted))), d, rtol=1e-5)
 
 
 def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(short_case):
