@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -243,25 +244,37 @@ class _Problem:
     build_s: float = 0.0
     _lazy: dict = field(default_factory=dict, repr=False)
 
-    def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix:
+    def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix | tuple:
         sym = self.symbols
         n_lifted = int(sym["wfull"].shape[0])
         if name not in self._lazy:
             if name == "e" and "J_E" in sym:           # the Gauss-Newton Hessian's Jacobian, already derived
-                jac = sym["J_E"]
-            elif name == "g":                          # the solver's own constraint Jacobian (its first rows)
+                jac = [sym["J_E"]]
+            elif name in ("g", "eg"):                  # the solver's own constraint Jacobian (its first rows)
                 _, jac_all = self.solver.get_function("nlp_jac_g")(sym["x"], sym["p"])
-                jac = jac_all[:self.n_g, :n_lifted]
+                jac = [jac_all[:self.n_g, :n_lifted]]
+                if name == "eg":                       # lifted: its last rows are those of R - e_read
+                    n_read = sym["n_read"]
+                    jac.append(ca.vertcat(-jac_all[jac_all.shape[0] - n_read:, :n_lifted], sym["J_prior"]))
             else:
-                jac = ca.jacobian({"e": sym["E"], "xs": ca.vec(sym["xs"])}[name], sym["wfull"])
-            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["x"], sym["p"]], [jac])
+                jac = [ca.jacobian({"e": sym["E"], "xs": ca.vec(sym["xs"])}[name], sym["wfull"])]
+            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["x"], sym["p"]], jac)
         if "expand" not in self._lazy:
             self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
                                                [ca.jacobian(sym["wfull_of_w"], sym["w"])])
         wf = self.expand_fn(w, p)           # the solver's vector: w, its copies, the lifted residuals
-        Jf = sp.csc_matrix(self._lazy[name](wf, p).sparse())
         D = sp.csc_matrix(self._lazy["expand"](w, p).sparse())
-        return (Jf @ D).tocsc()
+        out = self._lazy[name](wf, p)
+        out = [out] if isinstance(out, ca.DM) else out
+        chained = [(sp.csc_matrix(J.sparse()) @ D).tocsc() for J in out]
+        return chained[0] if len(chained) == 1 else tuple(chained)
+
+    def jac_eg(self, w, p) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """`jac_e` and `jac_g` together: with the residuals lifted, both from one evaluation of ``nlp_jac_g``."""
+        if "n_read" in self.symbols:
+            G, J = self._chain("eg", w, p)
+            return J, G
+        return self.jac_e(w, p), self.jac_g(w, p)
 
     def jac_e(self, w, p) -> sp.csc_matrix:
         """Jacobian of the stacked residuals E (objective 0.5 |E|²) with respect to w."""
@@ -571,12 +584,12 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
             # cluttered the terminal (dozens on a light spacecraft's arc)
             "show_eval_warnings": False}
     J = None
+    J_prior = ca.jacobian(E_prior, wfull) if lifted_residuals else None     # constant: the priors are linear
     if settings.hessian == "gauss-newton":
         sig = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", g.shape[0])
         if lifted_residuals:
-            Jp = ca.jacobian(E_prior, wfull)
-            H = ca.triu(sig * ca.diagcat(ca.mtimes(Jp.T, Jp), ca.MX.eye(n_read)))
+            H = ca.triu(sig * ca.diagcat(ca.mtimes(J_prior.T, J_prior), ca.MX.eye(n_read)))
         else:
             J = ca.jacobian(E, wfull)
             H = ca.triu(sig * ca.mtimes(J.T, J))
@@ -603,7 +616,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
         symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E, "xs": xs,
-                 **({"J_E": J} if J is not None else {})},
+                 **({"J_E": J} if J is not None else {}),
+                 **({"J_prior": J_prior, "n_read": n_read} if lifted_residuals else {})},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
@@ -928,12 +942,24 @@ def _inverse_root(A: np.ndarray) -> np.ndarray:
     and the covariance agrees with a dense KKT solve to 1e-7 of the sigmas
     instead of 4e-5).  An eigenvalue below 1e-14 of the largest (a direction
     the data do not determine) is raised to that floor: its variance is
-    huge, not dropped.
+    huge, not dropped.  A well-conditioned information (the usual case) takes
+    its Cholesky factor L instead, R = L⁻ᵀ: the same root to rounding, ~5x
+    less work than the eigen-decomposition (docs/design/smoother.md).
     """
     d = np.linalg.norm(A, axis=0)
     d[d == 0.0] = 1.0
     As = A / d
-    lam, V = np.linalg.eigh(As.T @ As)
+    N = As.T @ As
+    try:
+        L = scipy.linalg.cholesky(N, lower=True)
+        diag = np.diag(L)
+        if diag.min() > 1e-6 * diag.max():            # condition number of N below 1e12
+            Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
+            if info == 0:
+                return Linv.T / d[:, None]
+    except np.linalg.LinAlgError:
+        pass
+    lam, V = np.linalg.eigh(N)
     lam = np.maximum(lam, 1e-14 * max(lam.max(), 1e-300))
     return (V / np.sqrt(lam)) / d[:, None]
 
@@ -963,8 +989,9 @@ def linearisation(sol: Solution) -> dict:
     """
     if not sol.linear:
         prob = sol.problem
-        Z, lu, dep = _reduced(prob, sol.w_opt, prob.jac_g(sol.w_opt, sol.p_val))
-        sol.linear.update(J=prob.jac_e(sol.w_opt, sol.p_val).tocsr(), Z=Z, lu=lu, dep=dep,
+        J, G = prob.jac_eg(sol.w_opt, sol.p_val)
+        Z, lu, dep = _reduced(prob, sol.w_opt, G)
+        sol.linear.update(J=J.tocsr(), Z=Z, lu=lu, dep=dep,
                           g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
     return sol.linear
 
@@ -992,18 +1019,23 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     out_w = np.empty((int(has.sum()), 3))
     o = 0
     # interval by interval: its slots depend on the same few unknowns (its first node, its copies of the
-    # parameters' knots, the faces), so each is one dense product with those rows of the root (BLAS)
+    # parameters' knots, the faces), c of them: their covariance block (c, c) from those rows of the root,
+    # then each slot's (6, c) map through it (c² r + 36 c per slot flops, against 7 c r per slot for (Jₛ S))
     for m in range(M):
-        sl = m * S + np.flatnonzero(has[m])
-        n = len(sl)
+        slots = np.flatnonzero(has[m])
+        n = len(slots)
         if n == 0:
             continue
-        sub = Jx[(sl[:, None] * 7 + np.arange(7)[None, :]).ravel()]
-        cols = np.unique(sub.indices)
-        JS = (sub[:, cols].toarray() @ root[cols]).reshape(n, 7, -1)       # (n, 7, r)
-        Jt_S = np.einsum("rij,rjn->rin", _theta_map(xs[sl, :4]), JS[:, :4])
-        out_att[o:o + n] = np.einsum("rin,rjn->rij", Jt_S, Jt_S)
-        out_w[o:o + n] = np.sqrt(np.einsum("rin,rin->ri", JS[:, 4:], JS[:, 4:]))
+        block = Jx[m * S * 7:(m + 1) * S * 7]                     # the interval's rows, contiguous
+        cols = np.unique(block.indices)
+        Js = block[:, cols].toarray().reshape(S, 7, -1)[slots]      # (n, 7, c)
+        Rc = root[cols]
+        C = Rc @ Rc.T
+        A = np.concatenate([np.einsum("rij,rjc->ric", _theta_map(xs[m * S + slots, :4]), Js[:, :4]),
+                            Js[:, 4:]], axis=1)                     # (n, 6, c): attitude error, then rate
+        cov = np.einsum("ric,cd,rjd->rij", A, C, A, optimize=True)
+        out_att[o:o + n] = cov[:, :3, :3]
+        out_w[o:o + n] = np.sqrt(np.maximum(np.einsum("rii->ri", cov[:, 3:, 3:]), 0.0))
         o += n
     return out_att, out_w
 

@@ -141,6 +141,9 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
         "g": (prob.jac_g(w, p).toarray(), lambda v: np.array(prob.g_fn(v, p)).ravel()),
         "xs": (prob.jac_xs(w, p).toarray(), lambda v: np.array(prob.slots_fn(v, p)).ravel(order="F")),
     }
+    J_eg, G_eg = (m.toarray() for m in prob.jac_eg(w, p))   # lifted: both from the solver's one jac_g
+    np.testing.assert_allclose(J_eg, jacobians["E"][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(G_eg, jacobians["g"][0], rtol=1e-12, atol=1e-12)
     rng = np.random.default_rng(1)
     globals_ = np.arange(prob.index["k"].start, prob.index["Md"].stop)     # k, every offset and dipole knot
     faces = np.arange(prob.index["D"].start, prob.index["D"].stop)          # the face dipoles (panels)
@@ -239,6 +242,17 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
     ref, _ = kkt(sol.p_val, np.eye(n), np.zeros((prob.n_g, n)))
     d = np.sqrt(np.diag(ref))
     assert np.max(np.abs(sm.covariance(sol) - ref) / np.outer(d, d)) < 1e-6
+    # the slots' attitude-error covariance and rate sigma: Jₛ C Jₛᵀ through the attitude-error map
+    cov_att, sig_w = sm.slot_covariances(sol, sm.covariance_root(sol))
+    Jx = prob.jac_xs(sol.w_opt, sol.p_val).toarray()
+    slots = np.flatnonzero((layout.reading >= 0).ravel())          # the readings in layout order
+    xs = sol.x_slots.reshape(-1, 7)
+    for i in (0, len(slots) // 3, len(slots) - 1):
+        rows = Jx[slots[i] * 7:(slots[i] + 1) * 7]
+        c = rows @ ref @ rows.T
+        T = sm._theta_map(xs[slots[i], :4])
+        np.testing.assert_allclose(cov_att[i], T @ c[:4, :4] @ T.T, rtol=1e-6, atol=1e-9 * np.abs(c[:4, :4]).max())
+        np.testing.assert_allclose(sig_w[i], np.sqrt(np.diag(c)[4:]), rtol=1e-6)
     # the arrival cost at 200 s: the readings from there on weigh nothing; one constrained GN step
     t_s = 200.0
     p = sol.p_val.copy()
