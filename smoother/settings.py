@@ -42,9 +42,11 @@ class SmootherSettings:
                             exclusive_minimum=True)
     sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s) (same meaning and default as [ekf])",
                               minimum=0.0, exclusive_minimum=True)
-    sigma_torque_Nm: float = _f(1e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
-                                "interval gets a constant torque of prior 1-sigma density / sqrt(interval) "
-                                "(same meaning and default as [ekf]); 0 switches it off", minimum=0.0)
+    sigma_torque_Nm: float = _f(2e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
+                                "interval gets a constant torque of prior 1-sigma density / sqrt(interval); "
+                                "0 switches it off.  2e-7: the low-frequency density sigma sqrt(2 tau) of a "
+                                "~1e-8 N m aerodynamic plus radiation torque correlated over ~200 s "
+                                "(docs/design/smoother.md)", minimum=0.0)
     panels: str = _f("auto", "face dipoles: on adds a dipole per sunlit solar-panel face, d_f max(0, n_f . s_body) "
                      "(1 - eclipse), constant over the arc and estimated with the rest, and slows the dipole's "
                      "walk to the panels densities (the MAP of the [ekf] panels model); auto lets the filter bank's "
