@@ -269,6 +269,17 @@ class _Problem:
         chained = [(sp.csc_matrix(J.sparse()) @ D).tocsc() for J in out]
         return chained[0] if len(chained) == 1 else tuple(chained)
 
+    def strip(self) -> None:
+        """Drop the solver and the CasADi functions, keeping the layout attributes (n_w, index, ...).
+
+        A window's solution that only has to hand on its arrival cost and filter
+        start (its `linearisation` and `covariance_root` computed) needs no more;
+        a first window's continuation problem is otherwise held all day by the
+        solution carried to the second window (`windows.smooth_windows`).
+        """
+        self.solver = self.residual_fn = self.slots_fn = self.g_fn = self.expand_fn = None
+        self.symbols, self._lazy = {}, {}
+
     def jac_eg(self, w, p) -> tuple[sp.csc_matrix, sp.csc_matrix]:
         """`jac_e` and `jac_g` together: with the residuals lifted, both from one evaluation of ``nlp_jac_g``."""
         if "n_read" in self.symbols:
@@ -991,7 +1002,8 @@ def linearisation(sol: Solution) -> dict:
         prob = sol.problem
         J, G = prob.jac_eg(sol.w_opt, sol.p_val)
         Z, lu, dep = _reduced(prob, sol.w_opt, G)
-        sol.linear.update(J=J.tocsr(), Z=Z, lu=lu, dep=dep,
+        _, E = prob.residual_fn(sol.w_opt, sol.p_val)
+        sol.linear.update(J=J.tocsr(), Z=Z, lu=lu, dep=dep, E=np.asarray(E).ravel(),
                           g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
     return sol.linear
 
@@ -1247,8 +1259,7 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     keep = np.ones(lin["J"].shape[0])
     keep[np.flatnonzero(late)] = 0.0
     J = sp.diags(keep) @ lin["J"]
-    _, E = prob.residual_fn(sol.w_opt, sol.p_val)
-    E = np.asarray(E).ravel() * keep
+    E = lin["E"] * keep
     g, Z, lu, dep = lin["g"], lin["Z"], lin["lu"], lin["dep"]
     # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular
     # solution of G dw = -g on the dependent unknowns, then the least-squares step along Z

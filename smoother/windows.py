@@ -620,8 +620,13 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
             # the search's continuation shapes are not needed again (a later re-seed builds what it needs):
             # only the carried solution's problem stays.  Once per fresh start, not per window: the trim
             # that hands the memory back costs ~3 s (measured: 6 h in 128 s released after every window,
-            # 110 s without)
-            sm.release_problems(keep=[prev_sol.problem] if prev_sol is not None else [])
+            # 110 s without).  The carried solution's own problem (the plain form; the next windows solve the
+            # lifted one) goes too: what the next window reads of it is computed first
+            if prev_sol is not None:
+                sm.linearisation(prev_sol)
+                sm.covariance_root(prev_sol)
+                prev_sol.problem.strip()
+            sm.release_problems()
     bar.close()
     if last is not None and last.accepted:
         emit(last)
