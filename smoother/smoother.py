@@ -47,6 +47,7 @@ from .arc import Arc
 from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings
+from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG
 from .sun import sun_and_light
 
 W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
@@ -1528,6 +1529,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     white_fits: list = []        # (attempt, node quaternions, robust chi2/n) of every whole-arc fit that was white
     best = None
     tried = 0
+    second = None                # the attempt whose accepted fit asked for a second opinion
     for attempt in range(settings.max_reseeds + 1):
         cand = None
         if attempt == 0:
@@ -1565,15 +1567,34 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                          "status": sol.status, "stages": stages, "whole_arc": whole})
         if whole and chi2r <= white_limit(int(np.sum(has))):
             white_fits.append((attempt, sol.x_nodes[:, :4].copy(), chi2r))
-        # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort
-        rank = (not whole, not sol.success, chi2r)
+        # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort;
+        # among converged fits one of the rigid model that is white noise comes first (the simpler model that
+        # explains the readings, as in `_rigid_check`), then the lowest chi-square
+        rigid_white = stages[-1].get("model") == "rigid" and chi2r <= white_limit(int(np.sum(has)))
+        rank = (not whole, not sol.success, not rigid_white, chi2r)
         if best is None or rank < best[2]:
+            if second is not None and best is not None:
+                events.append(f"seed candidate {attempt}'s fit replaces candidate {second}'s: "
+                              + ("the rigid model, white noise" if rigid_white else
+                                 f"robust chi2/n {chi2r:.4g} against {best[1]:.4g}"))
             best = (sol, chi2r, rank, stages)
+        if second is not None:
+            break                # the second opinion is in, whatever it says
         if not whole:
             events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
                           f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
             continue
         if chi2r <= settings.chi2_accept and sol.success:
+            frac = _weak_fraction(sol, arc) if attempt < settings.max_reseeds else 0.0
+            if frac > WEAK_FRACTION and arc.duration_s >= LONG_ARC_S:
+                # the rotation about the field rides on the modelled torques alone: another start may fit as
+                # well far away (global-convergence draw 37, 0.26 deg/s: its first start converged 75 deg off
+                # at robust chi2/n 0.92 with the walks, the next one to the truth with the rigid model, 0.94)
+                second = attempt
+                events.append(f"the fit from seed candidate {attempt} is weakly determined ({100 * frac:.0f} % "
+                              f"of the readings above {WEAK_SIGMA_DEG:g} deg about their weakest axis): one more "
+                              f"start for a second opinion")
+                continue
             break
         why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
             settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
@@ -1624,6 +1645,18 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+def _weak_fraction(sol: Solution, arc: Arc) -> float:
+    """The fraction of the readings whose attitude 1-sigma about the weakest axis exceeds `WEAK_SIGMA_DEG`.
+
+    `observability.assess`'s figure, from the solution's own covariance (cached for `to_estimate`).
+    """
+    cov, _ = slot_covariances(sol, covariance_root(sol))
+    lam = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    if not np.all(np.isfinite(lam)):
+        return 0.0
+    return float(np.mean(np.degrees(np.sqrt(np.maximum(lam[:, -1], 0.0))) > WEAK_SIGMA_DEG))
 
 
 #: Two white fits of one arc whose node attitudes differ by more than this RMS (deg) are distinct answers.

@@ -476,6 +476,33 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
 
 
+@pytest.mark.slow
+def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
+    """Global-convergence draw 37 (|ω| 0.26 deg/s, 1 h, model-consistent): the first start converges 75 deg
+    off with the random walks at robust chi2/n 0.92, weakly determined about the field; the second start
+    (asked for because of that) fits the rigid model to white noise at the truth, and is the answer, flagged
+    ambiguous (the other white fit far away)."""
+    from pathlib import Path
+
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+
+    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
+    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == 37][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    assert len(est.stats["attempts"]) == 2
+    assert any("second opinion" in e for e in est.stats["events"])
+    assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.5
+
+
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
     """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on
     numpy, renormalised each step."""
