@@ -449,6 +449,22 @@ def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, line, dipole,
     assert settings.panels == ("on" if expected == "panels" else "off")
 
 
+def _global_convergence_draw(tmp_path, draw):
+    """Draw ``draw`` of cases/sweeps/global-convergence.toml, written as the sweep writes it: (case, arc, truth)."""
+    from pathlib import Path
+
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+
+    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
+    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == draw][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    return case, build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+
+
 @pytest.mark.slow
 def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks(tmp_path):
     """Global-convergence draw 18 (|ω| 0.65 deg/s, 1 h, model-consistent): its 480-s rigid stage stalls.
@@ -456,18 +472,7 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
     Before the fallback every seed candidate was abandoned there (robust chi2/n 20-880) and the arc
     rejected; with it the stage is re-solved with the random walks and the arc ends at the truth.
     """
-    from pathlib import Path
-
-    from smoother.simulator import simulate, write_case
-    from smoother.sweep import estimator_case, load_sweep, tasks
-
-    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
-    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == 18][0]
-    sim = simulate(task.spec)
-    sim.case = estimator_case(sim.case, task)
-    write_case(sim, tmp_path / "case")
-    case = load_case(tmp_path / "case" / "case.toml")
-    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    case, arc, truth = _global_convergence_draw(tmp_path, 18)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
     stages = [s for a in est.stats["attempts"] for s in a["stages"]]
@@ -482,18 +487,7 @@ def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
     off with the random walks at robust chi2/n 0.92, weakly determined about the field; the second start
     (asked for because of that) fits the rigid model to white noise at the truth, and is the answer, flagged
     ambiguous (the other white fit far away)."""
-    from pathlib import Path
-
-    from smoother.simulator import simulate, write_case
-    from smoother.sweep import estimator_case, load_sweep, tasks
-
-    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
-    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == 37][0]
-    sim = simulate(task.spec)
-    sim.case = estimator_case(sim.case, task)
-    write_case(sim, tmp_path / "case")
-    case = load_case(tmp_path / "case" / "case.toml")
-    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    case, arc, truth = _global_convergence_draw(tmp_path, 37)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
     assert len(est.stats["attempts"]) == 2
