@@ -43,6 +43,14 @@ K_OFFSET_CORRELATION_LIMIT = 0.99
 LONG_ARC_S = 1200.0
 
 
+def weak_axis(cov_att_rad2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per reading, the attitude 1-sigma about the weakest axis (deg) and that axis (body), of finite
+    attitude-error covariances (N, 3, 3) rad²."""
+    cov = 0.5 * (cov_att_rad2 + np.swapaxes(cov_att_rad2, 1, 2))
+    lam, vec = np.linalg.eigh(cov)
+    return np.degrees(np.sqrt(np.maximum(lam[:, -1], 0.0))), vec[:, :, -1]
+
+
 def assess(est: Estimate, arc: Arc, weak_sigma_deg: float = WEAK_SIGMA_DEG) -> dict:
     """Observability figures of an estimate and, when it is weak, a one-line ``warning``.
 
@@ -58,10 +66,7 @@ def assess(est: Estimate, arc: Arc, weak_sigma_deg: float = WEAK_SIGMA_DEG) -> d
     if not np.any(ok):
         out["verdict"] = "unknown (no finite attitude covariance)"
         return out
-    cov = 0.5 * (cov[ok] + np.swapaxes(cov[ok], 1, 2))
-    lam, vec = np.linalg.eigh(cov)
-    sig = np.degrees(np.sqrt(np.maximum(lam[:, -1], 0.0)))
-    weak = vec[:, :, -1]                                             # body axes (θ: q_est = q(θ) ⊗ q_true)
+    sig, weak = weak_axis(cov[ok])                                   # body axes (θ: q_est = q(θ) ⊗ q_true)
     b_gcrf, _ = arc.env_at(est.t_s[ok])
     b_body = att.rotate(est.q[ok], b_gcrf)
     b_hat = b_body / np.linalg.norm(b_body, axis=1, keepdims=True)

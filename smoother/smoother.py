@@ -47,7 +47,7 @@ from .arc import Arc
 from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings
-from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG
+from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG, weak_axis
 from .sun import sun_and_light
 
 W_SCALE_RAD_S = 0.01       # rate unknowns in units of 0.57 deg/s
@@ -753,6 +753,7 @@ class Solution:
     f_knots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))     # field error at its knots, nT
     root: np.ndarray | None = field(default=None, repr=False)     # `covariance_root`, once computed
     linear: dict = field(default_factory=dict, repr=False)         # `linearisation`, once computed
+    slot_cov: tuple | None = field(default=None, repr=False)       # `slot_covariances` of `root`, once computed
 
 
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
@@ -1023,6 +1024,8 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     covariance is (Jₛ S)(Jₛ S)ᵀ with Jₛ its rows of the slot states' sparse
     Jacobian (a slot depends on its interval's first node and the parameters only).
     """
+    if sol.slot_cov is not None and root is sol.root:
+        return sol.slot_cov
     prob = sol.problem
     Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w); xs is vec'd column-major: (7, M S)
     M, S = sol.layout.M, sol.layout.S
@@ -1050,6 +1053,8 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
         out_att[o:o + n] = cov[:, :3, :3]
         out_w[o:o + n] = np.sqrt(np.maximum(np.einsum("rii->ri", cov[:, 3:, 3:]), 0.0))
         o += n
+    if root is sol.root:
+        sol.slot_cov = (out_att, out_w)
     return out_att, out_w
 
 
@@ -1565,12 +1570,13 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
                          "status": sol.status, "stages": stages, "whole_arc": whole})
-        if whole and chi2r <= white_limit(int(np.sum(has))):
+        white = chi2r <= white_limit(int(np.sum(has)))
+        if whole and white:
             white_fits.append((attempt, sol.x_nodes[:, :4].copy(), chi2r))
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort;
         # among converged fits one of the rigid model that is white noise comes first (the simpler model that
         # explains the readings, as in `_rigid_check`), then the lowest chi-square
-        rigid_white = stages[-1].get("model") == "rigid" and chi2r <= white_limit(int(np.sum(has)))
+        rigid_white = white and stages[-1].get("model") == "rigid"
         rank = (not whole, not sol.success, not rigid_white, chi2r)
         if best is None or rank < best[2]:
             if second is not None and best is not None:
@@ -1650,13 +1656,12 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
 def _weak_fraction(sol: Solution, arc: Arc) -> float:
     """The fraction of the readings whose attitude 1-sigma about the weakest axis exceeds `WEAK_SIGMA_DEG`.
 
-    `observability.assess`'s figure, from the solution's own covariance (cached for `to_estimate`).
+    `observability.assess`'s figure, from the solution's own covariance (both cached for `to_estimate`).
     """
     cov, _ = slot_covariances(sol, covariance_root(sol))
-    lam = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
-    if not np.all(np.isfinite(lam)):
+    if not np.all(np.isfinite(cov)):
         return 0.0
-    return float(np.mean(np.degrees(np.sqrt(np.maximum(lam[:, -1], 0.0))) > WEAK_SIGMA_DEG))
+    return float(np.mean(weak_axis(cov)[0] > WEAK_SIGMA_DEG))
 
 
 #: Two white fits of one arc whose node attitudes differ by more than this RMS (deg) are distinct answers.

@@ -617,11 +617,11 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         prev_sol = sol if r.accepted else None
         r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
         if str(r.record.get("start", "")).startswith("DE seed"):
-            # the search's continuation shapes are not needed again (a later re-seed builds what it needs):
-            # only the carried solution's problem stays.  Once per fresh start, not per window: the trim
-            # that hands the memory back costs ~3 s (measured: 6 h in 128 s released after every window,
-            # 110 s without).  The carried solution's own problem (the plain form; the next windows solve the
-            # lifted one) goes too: what the next window reads of it is computed first
+            # the search's continuation shapes are not needed again (a later re-seed builds what it needs),
+            # nor is the carried solution's own problem (the plain form; the next windows solve the lifted
+            # one): what the next window reads of it is computed first, then it is stripped.  Once per fresh
+            # start, not per window: the trim that hands the memory back costs ~3 s (measured: 6 h in 128 s
+            # released after every window, 110 s without)
             if prev_sol is not None:
                 sm.linearisation(prev_sol)
                 sm.covariance_root(prev_sol)
