@@ -165,8 +165,8 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
 
 def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
     """The warm-start formulation (the readings' residuals lifted into the unknowns, `_build`) reaches the
-    same optimum as the plain one from the same near-truth start, with its lifted residuals equal to the
-    readings' at the end, and the same covariance."""
+    same optimum as the plain one from the same near-truth start (the same unknowns and cost, the cost
+    evaluated from the unknowns, not from the lifted residuals), and the same covariance."""
     case, arc, truth = short_case
     arc = arc.slice(0.0, 400.0)
     settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
