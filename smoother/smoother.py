@@ -445,6 +445,20 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
 #: after 1e-6 are below 1e-6 of a prior sigma); 1e-6 gives the same 6-h windowed result to 2e-9 deg and the
 #: same 1-h solution to 1e-9, 10-25 % faster (docs/design/smoother.md).
 IPOPT_TOL = 1e-6
+#: A warm-started solve (`solve(..., warm=True)`: a window from the last one) also stops once one
+#: iteration changes the objective ½χ² by less than this, with the constraints met to 1e-6 (scaled
+#: units: 1e-4 deg of quaternion) and the dual infeasibility below 1 ("Solved_To_Acceptable_Level", a
+#: success).  Reasoning: near the answer a Gauss-Newton step that lowers ½χ² by δ is about √(2δ)
+#: posterior sigmas long, so 1e-3 is a step of ~0.045 sigma and the later steps shrink geometrically;
+#: what IPOPT went on polishing was the dual infeasibility's linear tail (a window's ½χ² final to 7
+#: digits from its 4th of 9 iterations).  In practice the constraint level binds as often as the
+#: change: from starts 1e-4 to 3e-3 off on a 400-s arc any change limit up to 30 stopped at the same
+#: iteration, 1e-4 sigma from the tight optimum.  Measured (docs/design/smoother.md): the windows'
+#: solves 8-10 -> 4-5 iterations, the same answer to 1e-7 deg.  Not for the cold solves (continuation stages, first
+#: windows): there it also stopped on a plateau mid-way (global-convergence draw 40's 480-s stage) and
+#: changed the path.  IPOPT judges the change relative to max(1, |f|), so the build converts it with
+#: the objective's size at the answer, about half the number of readings.
+OBJ_CHANGE_STOP = 1e-3
 
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
@@ -595,6 +609,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
             # Invalid_Number_Detected in its record); CasADi's one-line warning per such evaluation only
             # cluttered the terminal (dozens on a light spacecraft's arc)
             "show_eval_warnings": False}
+    if lifted_residuals:                      # a warm start near the answer: stop on the objective's change
+        opts.update({"ipopt.acceptable_iter": 1, "ipopt.acceptable_tol": 1.0, "ipopt.acceptable_dual_inf_tol": 1.0,
+                     "ipopt.acceptable_constr_viol_tol": 1e-6,
+                     "ipopt.acceptable_obj_change_tol": OBJ_CHANGE_STOP / max(1.0, 0.5 * n_read)})
     J = None
     J_prior = ca.jacobian(E_prior, wfull) if lifted_residuals else None     # constant: the priors are linear
     if settings.hessian == "gauss-newton":
@@ -1384,7 +1402,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         white = rigid_stage and white_fit          # False after a fallback: the stage is no longer rigid
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
                        "chi2": sol.chi2, "chi2_robust": chi2r, "n_readings": n_read, "build_s": sol.build_s,
-                       "solve_s": sol.solve_s})
+                       "solve_s": sol.solve_s, "success": sol.success})
         if fallback is not None:
             stages[-1]["rigid_fallback"] = fallback
         if rigid_stage:
@@ -1778,7 +1796,7 @@ def _rigid_refuted(stages: list[dict]) -> dict | None:
         return None
     st = rigid[-1]
     n = st.get("n_readings")
-    if n and st["status"] == "Solve_Succeeded" and st["chi2_robust"] > white_limit(n):
+    if n and st.get("success", st["status"] == "Solve_Succeeded") and st["chi2_robust"] > white_limit(n):
         return {"length_s": st["length_s"], "chi2_robust": st["chi2_robust"], "limit": white_limit(n)}
     return None
 

@@ -186,6 +186,32 @@ def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
     np.testing.assert_allclose(np.sqrt(np.diag(sm.covariance(lifted))), d, rtol=1e-5)
 
 
+def test_the_objective_change_stop_ends_within_a_few_hundredths_of_a_sigma_of_the_optimum(short_case,
+                                                                                          monkeypatch):
+    """`OBJ_CHANGE_STOP`: a warm solve stops once an iteration changes ½χ² by less than 1e-3 (a step of
+    ~0.045 posterior sigma); the answer is then that close to the optimum a tight solve polishes to 1e-6
+    (every unknown within 0.05 of its sigma), reached in fewer iterations."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 400.0)
+    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
+    layout = _layout(arc, truth, settings)
+    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
+    init = _truth_initial(arc, truth, layout, model)
+    init.x_nodes = init.x_nodes + 2e-2 * np.random.default_rng(6).standard_normal(init.x_nodes.shape)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    monkeypatch.setattr(sm, "_SOLVERS", {})
+    early = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout, warm=True)
+    monkeypatch.setattr(sm, "_SOLVERS", {})
+    monkeypatch.setattr(sm, "OBJ_CHANGE_STOP", 0.0)
+    tight = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout, warm=True)
+    assert early.success and tight.success
+    assert early.status == "Solved_To_Acceptable_Level" and tight.status == "Solve_Succeeded"
+    assert early.iterations < tight.iterations
+    d = np.sqrt(np.diag(sm.covariance(tight)))
+    assert np.max(np.abs(early.w_opt - tight.w_opt) / d) < 0.05
+    assert early.cost - tight.cost < 1e-3
+
+
 def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(short_case):
     """With ``field_error_nT`` the readings see the model field plus the field error interpolated at each
     interval's middle, and the prior terms are the Gauss-Markov process sampled at the knots."""
@@ -312,7 +338,8 @@ def test_two_white_fits_far_apart_are_reported_as_an_ambiguous_answer():
 def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     """Only a converged rigid stage above its white-noise limit 1 + 4 sqrt(2/n) refutes the rigid model."""
     def stage(L, n, chi2, model="rigid", status="Solve_Succeeded"):
-        return {"length_s": L, "n_readings": n, "chi2_robust": chi2, "model": model, "status": status}
+        return {"length_s": L, "n_readings": n, "chi2_robust": chi2, "model": model, "status": status,
+                "success": status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")}
 
     assert sm.white_limit(960) == pytest.approx(1.0 + 4.0 * np.sqrt(2.0 / 960))
     walk = stage(1920, 1920, 1.0, model=None)
@@ -322,6 +349,9 @@ def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     flare = [stage(240, 240, 0.958), stage(480, 480, 4.04), stage(960, 960, 3.72), walk]
     refuted = sm._rigid_refuted(flare)
     assert refuted["length_s"] == 960 and refuted["chi2_robust"] == 3.72
+    # converged by the objective-change rule (`OBJ_CHANGE_STOP`) is converged
+    flare[2] = stage(960, 960, 3.72, status="Solved_To_Acceptable_Level")
+    assert sm._rigid_refuted(flare)["length_s"] == 960
     # rigid to the end (global-convergence draw 33: 1.77 at 480 s, white from 960 s): nothing refuted
     draw33 = [stage(240, 240, 0.967), stage(480, 480, 1.775), stage(960, 960, 1.009), stage(3599, 3599, 1.006)]
     assert sm._rigid_refuted(draw33) is None
