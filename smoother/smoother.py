@@ -1437,12 +1437,13 @@ def _param_series(knots_s, values, cov_block, constant) -> ParameterSeries:
                            constant=constant)
 
 
-def _dipole_with_faces(sol: Solution, cov: np.ndarray, arc: Arc, t_s: np.ndarray,
+def _dipole_with_faces(sol: Solution, root: np.ndarray, arc: Arc, t_s: np.ndarray,
                        q: np.ndarray) -> tuple[ParameterSeries, dict]:
     """The whole dipole at the readings (walk plus sunlit faces) with 1-sigma, and the faces' record.
 
     The sigma is that of the linear map from the dipole knots and face dipoles
-    (the attitude's share, through the faces' cosines, is left out).
+    (the attitude's share, through the faces' cosines, is left out); ``root`` the
+    covariance's square root (`covariance_root`).
     """
     ix, model = sol.problem.index, sol.model
     normals = np.asarray(model.normals, dtype=float)
@@ -1462,17 +1463,24 @@ def _dipole_with_faces(sol: Solution, cov: np.ndarray, arc: Arc, t_s: np.ndarray
             cols.append(ix["Md"].start + 3 * np.arange(W.shape[1]) + a)
             A.append(W)
         cols, A = np.concatenate(cols), np.hstack(A) * M_SCALE_AM2
-        sig[:, a] = np.sqrt(np.maximum(np.sum((A @ cov[np.ix_(cols, cols)]) * A, axis=1), 0.0))
+        sig[:, a] = np.sqrt(np.sum((A @ root[cols]) ** 2, axis=1))
     idd = ix["D"]
     faces = {"normals_body": normals.tolist(), "value": sol.d_faces.tolist(),
-             "sigma": (np.sqrt(np.maximum(np.diag(cov[idd, idd]), 0.0)) * M_SCALE_AM2).reshape(-1, 3).tolist()}
+             "sigma": (np.sqrt(np.sum(root[idd] ** 2, axis=1)) * M_SCALE_AM2).reshape(-1, 3).tolist()}
     return ParameterSeries(t_s=np.asarray(t_s, float), value=value, sigma=sig, constant=False), faces
 
 
 def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> Estimate:
-    """Turn a solution into an `Estimate` at every reading of the arc, with covariances."""
+    """Turn a solution into an `Estimate` at every reading of the arc, with covariances.
+
+    Every covariance is taken from the square root's rows (cov[I, J] = root[I] root[J]ᵀ): the
+    dense n_w x n_w matrix is never formed (200 MB and ~0.7 s on a 1-h window).
+    """
     root = covariance_root(sol)
-    cov = root @ root.T
+
+    def var(rows):                              # the variances of the unknowns ``rows``
+        return np.sum(root[rows] ** 2, axis=-1)
+
     cov_att, sig_w = slot_covariances(sol, root)
     has = sol.layout.reading >= 0
     ridx = sol.layout.reading[has]
@@ -1485,33 +1493,29 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     kref = float(sol.k / sol.w_opt[ix["k"]][0])
     ik = ix["k"].start
     ic = np.arange(ix["C"].start, ix["C"].stop)
-    sigma_k = float(np.sqrt(max(cov[ik, ik], 0.0)) * kref)
-    # ΔB = c / k at each knot: delta method on the (k, c) block (scaled: k = kref ks, c = C_SCALE C)
+    sigma_k = float(np.sqrt(var(ik)) * kref)
+    # ΔB = c / k at each knot: delta method on the (k, c) block (scaled: k = kref ks, c = C_SCALE C),
+    # g = (C_SCALE / k) e_c - (c kref / k²) e_k, so σ² = |g_c root[c] + g_k root[k]|²
     nc = len(sol.model.bias_knots_s)
     bias = sol.c_knots / sol.k
-    sig_b = np.zeros_like(bias)
-    for j in range(nc):
-        for a in range(3):
-            i = ic[3 * j + a]
-            g = np.zeros(cov.shape[0])
-            g[i] = C_SCALE / sol.k
-            g[ik] = -sol.c_knots[j, a] * kref / sol.k ** 2
-            sig_b[j, a] = np.sqrt(max(g @ cov @ g, 0.0))
+    g_c = C_SCALE / sol.k
+    g_k = -sol.c_knots.reshape(-1) * kref / sol.k ** 2                      # (3 nc,) in the order of ic
+    sig_b = np.sqrt(np.sum((g_c * root[ic] + g_k[:, None] * root[ik][None, :]) ** 2, axis=1)).reshape(nc, 3)
     bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
     stats = dict(stats)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
-    sd_kc = np.sqrt(np.maximum(np.diag(cov)[np.r_[ik, ic]], 1e-300))
-    stats["k_offset_correlation_max"] = float(np.max(np.abs(cov[ik, ic]) / (sd_kc[0] * sd_kc[1:])))
+    sd_k, sd_c = np.sqrt(max(var(ik), 1e-300)), np.sqrt(np.maximum(var(ic), 1e-300))
+    stats["k_offset_correlation_max"] = float(np.max(np.abs(root[ic] @ root[ik]) / (sd_k * sd_c)))
     iF = ix["F"]
-    field_series = (_param_series(sol.model.field_knots_s, sol.f_knots, cov[iF, iF] * FE_SCALE_NT ** 2, False)
-                    if sol.model.n_field else None)
+    field_series = (_param_series(sol.model.field_knots_s, sol.f_knots, root[iF] @ root[iF].T * FE_SCALE_NT ** 2,
+                                  False) if sol.model.n_field else None)
     if sol.model.n_faces:
-        dip, faces = _dipole_with_faces(sol, cov, arc, arc.t_s[ridx], q)
+        dip, faces = _dipole_with_faces(sol, root, arc, arc.t_s[ridx], q)
         stats["panel_dipoles_Am2"] = faces
     elif sol.model.dipole != "none":
         im = ix["Md"]
         dip = _param_series(sol.model.dipole_knots_s, sol.m_knots,
-                            cov[im, im] * M_SCALE_AM2 ** 2, sol.model.dipole == "constant")
+                            root[im] @ root[im].T * M_SCALE_AM2 ** 2, sol.model.dipole == "constant")
     else:
         dip = ParameterSeries(t_s=np.array([arc.t_s[0]]), value=np.zeros((1, 3)), sigma=np.zeros((1, 3)))
     return Estimate(method=method, epoch0=arc.epoch0, t_s=arc.t_s[ridx], q=att.continuous_sign(q),

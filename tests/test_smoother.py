@@ -212,6 +212,53 @@ def test_the_objective_change_stop_ends_within_a_few_hundredths_of_a_sigma_of_th
     assert early.cost - tight.cost < 1e-3
 
 
+def test_the_estimates_parameter_sigmas_are_those_of_the_dense_covariance(short_case):
+    """`to_estimate` reads every parameter's sigma off the covariance's square root; the same numbers come
+    from the dense covariance (`covariance`) by the textbook formulas: k, ΔB = c/k by the delta method on
+    (k, c), the dipole knots, the faces, the field-error knots, the k-offset correlation."""
+    case, arc, truth = short_case
+    sub = arc.slice(0.0, 240.0)
+    settings = SmootherSettings(dipole="linear", dipole_knot_s=80.0, bias="linear", bias_knot_s=80.0, panels="on",
+                                field_error_nT=30.0, field_error_knot_s=60.0)
+    layout = _layout(sub, truth, settings)
+    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "linear")
+    init = _truth_initial(sub, truth, layout, model)
+    sol = sm.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, init, 1.0, layout=layout)
+    assert sol.success and model.n_faces and model.n_field
+    est = sm.to_estimate(sol, sub, 1.0, "smoother", {})
+    cov, ix = sm.covariance(sol), sol.problem.index
+    kref = sol.k / sol.w_opt[ix["k"]][0]
+    ik, ic = ix["k"].start, np.arange(ix["C"].start, ix["C"].stop)
+    assert est.sigma_k == pytest.approx(np.sqrt(cov[ik, ik]) * kref, rel=1e-9)
+    sig_b = []
+    for j, i in enumerate(ic):
+        g = np.zeros(len(cov))
+        g[i], g[ik] = sm.C_SCALE / sol.k, -sol.c_knots.ravel()[j] * kref / sol.k ** 2
+        sig_b.append(np.sqrt(g @ cov @ g))
+    np.testing.assert_allclose(est.bias_nT.sigma.ravel(), sig_b, rtol=1e-9)
+    sd = np.sqrt(np.diag(cov))
+    assert est.stats["k_offset_correlation_max"] == pytest.approx(np.max(np.abs(cov[ik, ic]) / (sd[ik] * sd[ic])),
+                                                                  rel=1e-9)
+    iF = ix["F"]
+    np.testing.assert_allclose(est.field_error_gcrf_nT.sigma.ravel(), np.sqrt(np.diag(cov[iF, iF])) * sm.FE_SCALE_NT,
+                               rtol=1e-9)
+    iD = ix["D"]
+    np.testing.assert_allclose(np.ravel(est.stats["panel_dipoles_Am2"]["sigma"]),
+                               np.sqrt(np.diag(cov[iD, iD])) * sm.M_SCALE_AM2, rtol=1e-9)
+    # the whole dipole at a reading: the faces' cosines and the knots' hat weights on (D, Md), axis by axis
+    q = est.q
+    _, r = sub.env_at(est.t_s)
+    sun, lit = sm.sun_and_light(sub.epoch0, est.t_s, r)
+    cosines = np.stack(dyn.panel_cosines(q, sun, lit, np.asarray(model.normals, float)), axis=-1)
+    W = sm.hat_weights(est.t_s, model.dipole_knots_s)
+    for a in range(3):
+        cols = np.concatenate([iD.start + 3 * np.arange(model.n_faces) + a,
+                               ix["Md"].start + 3 * np.arange(W.shape[1]) + a])
+        A = np.hstack([cosines, W]) * sm.M_SCALE_AM2
+        dense = np.sqrt(np.einsum("ri,ij,rj->r", A, cov[np.ix_(cols, cols)], A))
+        np.testing.assert_allclose(est.dipole_Am2.sigma[:, a], dense, rtol=1e-8)
+
+
 def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(short_case):
     """With ``field_error_nT`` the readings see the model field plus the field error interpolated at each
     interval's middle, and the prior terms are the Gauss-Markov process sampled at the knots."""
