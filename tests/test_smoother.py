@@ -163,18 +163,24 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
             assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
 
 
-def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
-    """The warm-start formulation (the readings' residuals lifted into the unknowns, `_build`) reaches the
-    same optimum as the plain one from the same near-truth start (the same unknowns and cost, the cost
-    evaluated from the unknowns, not from the lifted residuals), and the same covariance."""
+def _knotted_400s(short_case, perturbation, seed):
+    """The first 400 s with linear bias and dipole at 100-s knots, started from the truth with the node
+    states perturbed by ``perturbation`` (Gaussian, per component): arc, inertia, settings, layout, model, init."""
     case, arc, truth = short_case
     arc = arc.slice(0.0, 400.0)
     settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
     layout = _layout(arc, truth, settings)
     model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
     init = _truth_initial(arc, truth, layout, model)
-    init.x_nodes = init.x_nodes + 1e-3 * np.random.default_rng(5).standard_normal(init.x_nodes.shape)
-    inertia = dyn.Inertia(case.inertia_kg_m2)
+    init.x_nodes = init.x_nodes + perturbation * np.random.default_rng(seed).standard_normal(init.x_nodes.shape)
+    return arc, dyn.Inertia(case.inertia_kg_m2), settings, layout, model, init
+
+
+def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
+    """The warm-start formulation (the readings' residuals lifted into the unknowns, `_build`) reaches the
+    same optimum as the plain one from the same near-truth start (the same unknowns and cost, the cost
+    evaluated from the unknowns, not from the lifted residuals), and the same covariance."""
+    arc, inertia, settings, layout, model, init = _knotted_400s(short_case, 1e-3, seed=5)
     plain = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout)
     lifted = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout, warm=True)
     assert plain.success and lifted.success
@@ -191,14 +197,7 @@ def test_the_objective_change_stop_ends_within_a_few_hundredths_of_a_sigma_of_th
     """`OBJ_CHANGE_STOP`: a warm solve stops once an iteration changes ½χ² by less than 1e-3 (a step of
     ~0.045 posterior sigma); the answer is then that close to the optimum a tight solve polishes to 1e-6
     (every unknown within 0.05 of its sigma), reached in fewer iterations."""
-    case, arc, truth = short_case
-    arc = arc.slice(0.0, 400.0)
-    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
-    layout = _layout(arc, truth, settings)
-    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
-    init = _truth_initial(arc, truth, layout, model)
-    init.x_nodes = init.x_nodes + 2e-2 * np.random.default_rng(6).standard_normal(init.x_nodes.shape)
-    inertia = dyn.Inertia(case.inertia_kg_m2)
+    arc, inertia, settings, layout, model, init = _knotted_400s(short_case, 2e-2, seed=6)
     monkeypatch.setattr(sm, "_SOLVERS", {})
     early = sm.solve(arc, inertia, settings, model, init, 1.0, layout=layout, warm=True)
     monkeypatch.setattr(sm, "_SOLVERS", {})
