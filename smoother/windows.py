@@ -268,6 +268,11 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
     init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
+    # the search's continuation shapes are not needed again (a later re-seed builds what it needs): dropped
+    # before the window's own problem is built, so the two are never held together.  Once per fresh start:
+    # the trim that hands the memory back costs ~3 s (6 h in 128 s released after every window, 110 s without)
+    found.solution.problem.strip()
+    sm.release_problems()
     sol = sm.solve(sub, inertia, settings, model, init, sigma, layout=layout, warm=True)
     chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
@@ -621,17 +626,6 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         absorb(r)
         prev_sol = sol if r.accepted else None
         r.w_opt = r.p_val = None                 # the solution lives on in prev_sol only
-        if str(r.record.get("start", "")).startswith("DE seed"):
-            # the search's continuation shapes are not needed again (a later re-seed builds what it needs),
-            # nor is the carried solution's own problem (the plain form; the next windows solve the lifted
-            # one): what the next window reads of it is computed first, then it is stripped.  Once per fresh
-            # start, not per window: the trim that hands the memory back costs ~3 s (measured: 6 h in 128 s
-            # released after every window, 110 s without)
-            if prev_sol is not None:
-                sm.linearisation(prev_sol)
-                sm.covariance_root(prev_sol)
-                prev_sol.problem.strip()
-            sm.release_problems()
     bar.close()
     if last is not None and last.accepted:
         emit(last)
