@@ -273,10 +273,10 @@ class _Problem:
     def strip(self) -> None:
         """Drop the solver and the CasADi functions, keeping the layout attributes (n_w, index, ...).
 
-        A window's solution that only has to hand on its arrival cost and filter
-        start (its `linearisation` and `covariance_root` computed) needs no more;
-        a first window's continuation problem is otherwise held all day by the
-        solution carried to the second window (`windows.smooth_windows`).
+        A solution that has handed on all that is read of it needs no more: a fresh
+        window's continuation answer once its nodes start the window's own solve
+        (`windows._from_scratch`), whose references would otherwise keep the
+        continuation's problem alive while the window's is built.
         """
         self.solver = self.residual_fn = self.slots_fn = self.g_fn = self.expand_fn = None
         self.symbols, self._lazy = {}, {}
@@ -445,7 +445,8 @@ def _nonzeros(dense: np.ndarray, shape: tuple[int, int], pattern) -> np.ndarray:
 #: after 1e-6 are below 1e-6 of a prior sigma); 1e-6 gives the same 6-h windowed result to 2e-9 deg and the
 #: same 1-h solution to 1e-9, 10-25 % faster (docs/design/smoother.md).
 IPOPT_TOL = 1e-6
-#: A warm-started solve (`solve(..., warm=True)`: a window from the last one) also stops once one
+#: A warm-started solve (`solve(..., warm=True)`: a window from the last one, or a fresh window's
+#: re-solve from the continuation's answer) also stops once one
 #: iteration changes the objective ½χ² by less than this, with the constraints met to 1e-6 (scaled
 #: units: 1e-4 deg of quaternion) and the dual infeasibility below 1 ("Solved_To_Acceptable_Level", a
 #: success).  Reasoning: near the answer a Gauss-Newton step that lowers ½χ² by δ is about √(2δ)
@@ -454,9 +455,9 @@ IPOPT_TOL = 1e-6
 #: digits from its 4th of 9 iterations).  In practice the constraint level binds as often as the
 #: change: from starts 1e-4 to 3e-3 off on a 400-s arc any change limit up to 30 stopped at the same
 #: iteration, 1e-4 sigma from the tight optimum.  Measured (docs/design/smoother.md): the windows'
-#: solves 8-10 -> 4-5 iterations, the same answer to 1e-7 deg.  Not for the cold solves (continuation stages, first
-#: windows): there it also stopped on a plateau mid-way (global-convergence draw 40's 480-s stage) and
-#: changed the path.  IPOPT judges the change relative to max(1, |f|), so the build converts it with
+#: solves 8-10 -> 4-5 iterations, the same answer to 1e-7 deg.  Not for the cold solves (the
+#: continuation's stages): there it also stopped on a plateau mid-way (global-convergence draw 40's
+#: 480-s stage) and changed the path.  IPOPT judges the change relative to max(1, |f|), so the build converts it with
 #: the objective's size at the answer, about half the number of readings.
 OBJ_CHANGE_STOP = 1e-3
 
@@ -1800,7 +1801,7 @@ def _rigid_refuted(stages: list[dict]) -> dict | None:
         return None
     st = rigid[-1]
     n = st.get("n_readings")
-    if n and st.get("success", st["status"] == "Solve_Succeeded") and st["chi2_robust"] > white_limit(n):
+    if n and st["success"] and st["chi2_robust"] > white_limit(n):
         return {"length_s": st["length_s"], "chi2_robust": st["chi2_robust"], "limit": white_limit(n)}
     return None
 
