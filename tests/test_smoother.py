@@ -395,7 +395,7 @@ def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     flare = [stage(240, 240, 0.958), stage(480, 480, 4.04), stage(960, 960, 3.72), walk]
     refuted = sm._rigid_refuted(flare)
     assert refuted["length_s"] == 960 and refuted["chi2_robust"] == 3.72
-    # converged by the objective-change rule (`OBJ_CHANGE_STOP`) is converged
+    # converged at IPOPT's acceptable level (its own, or the warm solves' `OBJ_CHANGE_STOP`) is converged
     flare[2] = stage(960, 960, 3.72, status="Solved_To_Acceptable_Level")
     assert sm._rigid_refuted(flare)["length_s"] == 960
     # rigid to the end (global-convergence draw 33: 1.77 at 480 s, white from 960 s): nothing refuted
