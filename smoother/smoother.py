@@ -222,10 +222,8 @@ class _Problem:
     """One built NLP (a shape) with its solver and helper functions.
 
     ``residual_fn``, ``slots_fn`` and ``g_fn`` take the unlifted unknowns w
-    and the parameters; `jac_e`, `jac_g` and `jac_xs` give the Jacobians
-    with respect to w as scipy sparse matrices, built on first use (the
-    continuation's intermediate stages never need them) by the chain rule
-    through the lifted space, where they are block-structured and cheap.
+    and the parameters; `linear_jacobians` gives their Jacobians with
+    respect to w as scipy sparse matrices.
     """
 
     solver: ca.Function
@@ -245,30 +243,47 @@ class _Problem:
     build_s: float = 0.0
     _lazy: dict = field(default_factory=dict, repr=False)
 
-    def _chain(self, name: str, w: np.ndarray, p: np.ndarray) -> sp.csc_matrix | tuple:
+    def linear_jacobians(self, w, p) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+        """J (of the stacked residuals E), G (of the continuity and norm constraints) and Jx (of the slot
+        states, vec of (7, M S)) with respect to w: the covariances' linearisation.
+
+        One derivative pass through the intervals gives all three (`_make_interval_functions`'s third
+        function), in the lifted space where they are block-structured and cheap, then chained through
+        the copies (d wfull / d w).  Built on first use: the continuation's intermediate stages never
+        need it.  Evaluated into numpy buffers: CasADi's own sparse-matrix conversion of the ~1e6
+        nonzeros of a 1-h window took longer than the derivative pass's last third.
+        """
         sym = self.symbols
-        n_lifted = int(sym["wfull"].shape[0])
-        if name not in self._lazy:
-            if name == "e" and "J_E" in sym:           # the Gauss-Newton Hessian's Jacobian, already derived
-                jac = [sym["J_E"]]
-            elif name in ("g", "eg"):                  # the solver's own constraint Jacobian (its first rows)
-                _, jac_all = self.solver.get_function("nlp_jac_g")(sym["x"], sym["p"])
-                jac = [jac_all[:self.n_g, :n_lifted]]
-                if name == "eg":                       # lifted: its last rows are those of R - e_read
-                    n_read = sym["n_read"]
-                    jac.append(ca.vertcat(-jac_all[jac_all.shape[0] - n_read:, :n_lifted], sym["J_prior"]))
-            else:
-                jac = [ca.jacobian({"e": sym["E"], "xs": ca.vec(sym["xs"])}[name], sym["wfull"])]
-            self._lazy[name] = ca.Function(f"jac_{name}_lifted", [sym["x"], sym["p"]], jac)
-        if "expand" not in self._lazy:
-            self._lazy["expand"] = ca.Function("jac_expand", [sym["w"], sym["p"]],
-                                               [ca.jacobian(sym["wfull_of_w"], sym["w"])])
-        wf = self.expand_fn(w, p)           # the solver's vector: w, its copies, the lifted residuals
-        D = sp.csc_matrix(self._lazy["expand"](w, p).sparse())
-        out = self._lazy[name](wf, p)
-        out = [out] if isinstance(out, ca.DM) else out
-        chained = [(sp.csc_matrix(J.sparse()) @ D).tocsc() for J in out]
-        return chained[0] if len(chained) == 1 else tuple(chained)
+        if "linear" not in self._lazy:
+            both, args, continuity, readings, E_prior = sym["both"]
+            x_end, e_raw, xs = both(*args)
+            n_g, n_e = self.n_g, int(sym["E"].shape[0])
+            full = ca.jacobian(ca.vertcat(continuity(x_end), readings(e_raw), E_prior, ca.vec(xs)), sym["wfull"])
+            fn = ca.Function("jac_linear_lifted", [sym["x"], sym["p"]],
+                             [full[:n_g, :], full[n_g:n_g + n_e, :], full[n_g + n_e:, :]])
+            expand = ca.Function("jac_expand", [sym["w"], sym["p"]], [ca.jacobian(sym["wfull_of_w"], sym["w"])])
+            self._lazy["linear"] = [(f, f.buffer()) for f in (fn, expand)]
+        (fn, (buf, run)), (fx, (buf_x, run_x)) = self._lazy["linear"]
+        wf = np.array(self.expand_fn(w, p)).ravel()      # the solver's vector: w, its copies, the lifted residuals
+        p = np.ascontiguousarray(p, dtype=float).ravel()
+        w = np.ascontiguousarray(w, dtype=float).ravel()
+
+        def evaluate(f, b, go, ins):
+            outs = [np.empty(f.nnz_out(i)) for i in range(f.n_out())]
+            for i, a in enumerate(ins):
+                b.set_arg(i, memoryview(a))
+            for i, o in enumerate(outs):
+                b.set_res(i, memoryview(o))
+            go()
+            mats = []
+            for i, o in enumerate(outs):
+                s_ = f.sparsity_out(i)
+                mats.append(sp.csc_matrix((o, np.array(s_.row()), np.array(s_.colind())), shape=s_.shape))
+            return mats
+
+        D, = evaluate(fx, buf_x, run_x, [w, p])
+        G, J, Jx = (M @ D for M in evaluate(fn, buf, run, [wf, p]))
+        return J.tocsr(), G.tocsc(), Jx.tocsr()
 
     def strip(self) -> None:
         """Drop the solver and the CasADi functions, keeping the layout attributes (n_w, index, ...).
@@ -280,25 +295,6 @@ class _Problem:
         """
         self.solver = self.residual_fn = self.slots_fn = self.g_fn = self.expand_fn = None
         self.symbols, self._lazy = {}, {}
-
-    def jac_eg(self, w, p) -> tuple[sp.csc_matrix, sp.csc_matrix]:
-        """`jac_e` and `jac_g` together: with the residuals lifted, both from one evaluation of ``nlp_jac_g``."""
-        if "n_read" in self.symbols:
-            G, J = self._chain("eg", w, p)
-            return J, G
-        return self.jac_e(w, p), self.jac_g(w, p)
-
-    def jac_e(self, w, p) -> sp.csc_matrix:
-        """Jacobian of the stacked residuals E (objective 0.5 |E|²) with respect to w."""
-        return self._chain("e", w, p)
-
-    def jac_g(self, w, p) -> sp.csc_matrix:
-        """Jacobian of the continuity and norm constraints with respect to w."""
-        return self._chain("g", w, p)
-
-    def jac_xs(self, w, p) -> sp.csc_matrix:
-        """Jacobian of the slot states (vec of (7, M S)) with respect to w."""
-        return self._chain("xs", w, p)
 
 
 _SOLVERS: dict = {}
@@ -313,7 +309,7 @@ MAX_CACHED_PROBLEMS = 8
 _INTERVALS: dict = {}
 
 
-def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:
+def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ...]:
     """`_make_interval_functions`, built once per shape."""
     key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals))
     if key not in _INTERVALS:
@@ -323,7 +319,7 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
     return _INTERVALS[key]
 
 
-def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ca.Function]:
+def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ...]:
     """One shooting interval: P RK4 steps from x0, and the states and residuals at its S slots.
 
     Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, h the
@@ -338,7 +334,9 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
-    (y − ŷ)·w, and the slot function, output xs (7, S) slot states.
+    (y − ŷ)·w, the slot function, output xs (7, S) slot states, and both in
+    one function (the linearisation: one derivative pass gives the
+    constraints', the residuals' and the slot states' Jacobians).
     """
     x0 = ca.SX.sym("x0", 7)
     m = ca.SX.sym("m", 3)
@@ -386,7 +384,8 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
-    return fit, slots
+    both = ca.Function("interval_both", args, [x, ca.vertcat(*es), xs])
+    return fit, slots, both
 
 
 def eval_threads() -> int:
@@ -482,7 +481,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     """
     t0 = time.perf_counter()
     nf = len(normals)
-    interval, interval_slots = _interval_functions(inertia, S, n_steps, normals)
+    interval, interval_slots, interval_both = _interval_functions(inertia, S, n_steps, normals)
     F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
     F_slots = interval_slots.map(M)
     X = ca.MX.sym("X", 7, M + 1)
@@ -554,8 +553,17 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
             P["oh"], P["y"], P["w"], P["ca"], P["cb"], d_int, sun_int, lit_int, fe_int]
     x_end, e_raw = F(*args)
     xs = F_slots(*args)
-    r_norm = ca.vec(e_raw) / P["sigma"]
-    e_read = _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
+
+    def readings(e_raw):
+        r_norm = ca.vec(e_raw) / P["sigma"]
+        return _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
+
+    g_norm = ca.sumsqr(X[:4, 0]) - 1.0
+
+    def continuity(x_end):
+        return ca.vertcat(ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:]), g_norm)
+
+    e_read = readings(e_raw)
     e_terms = [e_read]
     n_read = int(e_read.shape[0])
     if nc > 1:
@@ -584,9 +592,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     E_prior = ca.vertcat(*e_terms[1:])
-    g_cont = ca.vec(ca.mtimes(ca.inv(w_unscale), x_end) - X[:, 1:])
-    g_norm = ca.sumsqr(X[:4, 0]) - 1.0
-    g_core = ca.vertcat(g_cont, g_norm)
+    g_core = continuity(x_end)
     if lifted_residuals:
         # the readings' residuals lifted too: R (one per slot) tied by R = e_read, the objective
         # ½|R|² + ½|E_prior|² with E_prior linear in w.  The Gauss-Newton Hessian is then I on R plus the
@@ -646,9 +652,11 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
-        symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E, "xs": xs,
-                 **({"J_E": J} if J is not None else {}),
-                 **({"J_prior": J_prior, "n_read": n_read} if lifted_residuals else {})},
+        symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E,
+                 # the linearisation's one pass (`_Problem.linear_jacobians`): the intervals' three outputs
+                 # from one mapped function, and how the constraints and the residuals are made of them
+                 "both": (interval_both.map(M, "thread", threads) if threads > 1 else interval_both.map(M), args,
+                          continuity, readings, E_prior)},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
@@ -966,10 +974,10 @@ def _reduced(prob: _Problem, w: np.ndarray, G: sp.spmatrix) -> tuple[np.ndarray,
     return Z, lu, dep
 
 
-def _inverse_root(A: np.ndarray) -> np.ndarray:
-    """R (r, r) with R Rᵀ = (AᵀA)⁻¹, for a dense Jacobian A (rows, r).
+def _inverse_root(N: np.ndarray) -> np.ndarray:
+    """R (r, r) with R Rᵀ = N⁻¹, for an information matrix N = AᵀA (r, r).
 
-    The information AᵀA is formed on the scale of A's column norms (Jacobi
+    N is factored on the scale of its diagonal, A's column norms (Jacobi
     scaling: its condition number drops from ~4e5 to ~2e4 on a 30-min arc,
     and the covariance agrees with a dense KKT solve to 1e-7 of the sigmas
     instead of 4e-5).  An eigenvalue below 1e-14 of the largest (a direction
@@ -978,12 +986,11 @@ def _inverse_root(A: np.ndarray) -> np.ndarray:
     its Cholesky factor L instead, R = L⁻ᵀ: the same root to rounding, ~5x
     less work than the eigen-decomposition (docs/design/smoother.md).
     """
-    d = np.linalg.norm(A, axis=0)
+    d = np.sqrt(np.maximum(np.diag(N), 0.0))
     d[d == 0.0] = 1.0
-    As = A / d
-    N = As.T @ As
+    Ns = N / d[:, None] / d[None, :]
     try:
-        L = scipy.linalg.cholesky(N, lower=True)
+        L = scipy.linalg.cholesky(Ns, lower=True)
         diag = np.diag(L)
         if diag.min() > 1e-6 * diag.max():            # condition number of N below 1e12
             Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
@@ -991,7 +998,7 @@ def _inverse_root(A: np.ndarray) -> np.ndarray:
                 return Linv.T / d[:, None]
     except np.linalg.LinAlgError:
         pass
-    lam, V = np.linalg.eigh(N)
+    lam, V = np.linalg.eigh(Ns)
     lam = np.maximum(lam, 1e-14 * max(lam.max(), 1e-300))
     return (V / np.sqrt(lam)) / d[:, None]
 
@@ -1009,22 +1016,25 @@ def covariance_root(sol: Solution) -> np.ndarray:
     """
     if sol.root is None:
         lin = linearisation(sol)
-        sol.root = lin["Z"] @ _inverse_root(np.asarray(lin["J"] @ lin["Z"]))
+        sol.root = lin["Z"] @ _inverse_root(lin["N"])
     return sol.root
 
 
 def linearisation(sol: Solution) -> dict:
-    """The solution's linearisation, computed once: J (of E), the constraints g, and Z, lu, dep (`_reduced` of G).
+    """The solution's linearisation, computed once: J (of E), Jx (of the slot states), the constraints g,
+    Z, lu, dep (`_reduced` of G) and N = (JZ)ᵀ JZ, the information in the null space.
 
     The covariance and the arrival cost both need them; the arrival cost's
-    weights (the late readings' zero) change neither G nor the other rows of J.
+    weights (the late readings' zero) change neither G nor the other rows of J,
+    and its information is N less the late rows' share.
     """
     if not sol.linear:
         prob = sol.problem
-        J, G = prob.jac_eg(sol.w_opt, sol.p_val)
+        J, G, Jx = prob.linear_jacobians(sol.w_opt, sol.p_val)
         Z, lu, dep = _reduced(prob, sol.w_opt, G)
         _, E = prob.residual_fn(sol.w_opt, sol.p_val)
-        sol.linear.update(J=J.tocsr(), Z=Z, lu=lu, dep=dep, E=np.asarray(E).ravel(),
+        JZ = np.asarray(J @ Z)
+        sol.linear.update(J=J, Jx=Jx, Z=Z, lu=lu, dep=dep, E=np.asarray(E).ravel(), N=JZ.T @ JZ,
                           g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
     return sol.linear
 
@@ -1046,7 +1056,7 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     if sol.slot_cov is not None and root is sol.root:
         return sol.slot_cov
     prob = sol.problem
-    Jx = prob.jac_xs(sol.w_opt, sol.p_val).tocsr()     # (7 M S, n_w); xs is vec'd column-major: (7, M S)
+    Jx = linearisation(sol)["Jx"]                       # (7 M S, n_w); xs is vec'd column-major: (7, M S)
     M, S = sol.layout.M, sol.layout.S
     has = (sol.layout.reading >= 0)
     xs = sol.x_slots.reshape(M * S, 7)
@@ -1281,20 +1291,21 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     # (test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution re-evaluates), without a
     # second evaluation of J, G and g
     lin = linearisation(sol)
+    rows = np.flatnonzero(late)
     keep = np.ones(lin["J"].shape[0])
-    keep[np.flatnonzero(late)] = 0.0
-    J = sp.diags(keep) @ lin["J"]
-    E = lin["E"] * keep
+    keep[rows] = 0.0
+    J, E = lin["J"], lin["E"]
     g, Z, lu, dep = lin["g"], lin["Z"], lin["lu"], lin["dep"]
+    # the information without the late readings: the whole window's less theirs (the overlap's rows only)
+    JZ_late = np.asarray(J[rows] @ Z)
+    R = _inverse_root(lin["N"] - JZ_late.T @ JZ_late)
     # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular
     # solution of G dw = -g on the dependent unknowns, then the least-squares step along Z
     dw = np.zeros(prob.n_w)
     dw[dep] = lu.solve(-g)
-    JZ = np.asarray(J @ Z)
-    R = _inverse_root(JZ)
-    step = dw - Z @ (R @ (R.T @ (JZ.T @ (E + J @ dw))))
+    step = dw - Z @ (R @ (R.T @ (Z.T @ (J.T @ (keep * (E + J @ dw))))))
     A = _z0_map(sol, t_s)
-    AS = A @ (Z @ R)
+    AS = (A @ Z) @ R
     cov = AS @ AS.T
     mean = A @ (sol.w_opt + step)
     mean[:4] /= np.linalg.norm(mean[:4])

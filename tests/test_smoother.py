@@ -136,14 +136,12 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
         init.f_knots = 20.0 * np.random.default_rng(3).standard_normal((model.n_field, 3))
     p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
     w = sm._pack(prob, init, init.k, model, layout.M) + 1e-3 * np.random.default_rng(0).standard_normal(prob.n_w)
+    J, G, Jx = (m.toarray() for m in prob.linear_jacobians(w, p))       # one derivative pass gives all three
     jacobians = {
-        "E": (prob.jac_e(w, p).toarray(), lambda v: np.array(prob.residual_fn(v, p)[1]).ravel()),
-        "g": (prob.jac_g(w, p).toarray(), lambda v: np.array(prob.g_fn(v, p)).ravel()),
-        "xs": (prob.jac_xs(w, p).toarray(), lambda v: np.array(prob.slots_fn(v, p)).ravel(order="F")),
+        "E": (J, lambda v: np.array(prob.residual_fn(v, p)[1]).ravel()),
+        "g": (G, lambda v: np.array(prob.g_fn(v, p)).ravel()),
+        "xs": (Jx, lambda v: np.array(prob.slots_fn(v, p)).ravel(order="F")),
     }
-    J_eg, G_eg = (m.toarray() for m in prob.jac_eg(w, p))   # lifted: both from the solver's one jac_g
-    np.testing.assert_allclose(J_eg, jacobians["E"][0], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(G_eg, jacobians["g"][0], rtol=1e-12, atol=1e-12)
     rng = np.random.default_rng(1)
     globals_ = np.arange(prob.index["k"].start, prob.index["Md"].stop)     # k, every offset and dipole knot
     faces = np.arange(prob.index["D"].start, prob.index["D"].stop)          # the face dipoles (panels)
@@ -305,7 +303,7 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
     prob = sol.problem
 
     def kkt(p, rhs_top, rhs_bottom):
-        J, G = prob.jac_e(sol.w_opt, p).toarray(), prob.jac_g(sol.w_opt, p).toarray()
+        J, G, _ = (m.toarray() for m in prob.linear_jacobians(sol.w_opt, p))
         n, m = J.shape[1], G.shape[0]
         K = np.block([[J.T @ J, G.T], [G, np.zeros((m, m))]])
         return np.linalg.solve(K, np.vstack([rhs_top, rhs_bottom]))[:n], J
@@ -316,7 +314,7 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
     assert np.max(np.abs(sm.covariance(sol) - ref) / np.outer(d, d)) < 1e-6
     # the slots' attitude-error covariance and rate sigma: Jₛ C Jₛᵀ through the attitude-error map
     cov_att, sig_w = sm.slot_covariances(sol, sm.covariance_root(sol))
-    Jx = prob.jac_xs(sol.w_opt, sol.p_val).toarray()
+    Jx = prob.linear_jacobians(sol.w_opt, sol.p_val)[2].toarray()
     slots = np.flatnonzero((layout.reading >= 0).ravel())          # the readings in layout order
     xs = sol.x_slots.reshape(-1, 7)
     for i in (0, len(slots) // 3, len(slots) - 1):
@@ -331,7 +329,7 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
     p[sm._p_slice(prob, "w")][(layout.slot_t_s >= t_s - 1e-9).ravel()] = 0.0
     _, E = prob.residual_fn(sol.w_opt, p)
     g = np.asarray(prob.g_fn(sol.w_opt, p)).ravel()
-    J = prob.jac_e(sol.w_opt, p).toarray()
+    J = prob.linear_jacobians(sol.w_opt, p)[0].toarray()
     step, _ = kkt(p, -(J.T @ np.asarray(E).ravel())[:, None], -g[:, None])
     A = sm._z0_map(sol, t_s)
     cov_ref, _ = kkt(p, A.T, np.zeros((prob.n_g, A.shape[0])))
