@@ -529,7 +529,7 @@ def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
 
 def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0: np.ndarray, P0: np.ndarray,
                    sigma_meas: float, grid: StepGrid, start: int = 0, stop: int | None = None,
-                   progress=None) -> FilterHistory:
+                   progress=None, covariances: bool = True) -> FilterHistory:
     """Run one filter over readings ``start .. stop−1``.
 
     ``x0``, ``P0`` the state at reading ``start`` before its update when ``start == 0``,
@@ -537,15 +537,18 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     last row: ``filter_forward(..., h.x_filt[-1], h.P_filt[-1], start=stop_before)``).
     The grid steps run in calls of `FILTER_CHUNK` (`_filter_chunk`); a step without a
     reading only predicts.  A diverged filter's history is NaN from the reading it diverged at.
+    ``covariances=False``: the history's P_pred, P_filt and Phi are left empty
+    (shape (N, 0, 0)), for a caller that needs only the states (a window's warm start).
     """
     stop = arc.n if stop is None else stop
     n_read = stop - start
     L, n_err, y, onehot, bg, tg, b, r, sun, lit, at, R, var_tau, d_rate, var_f, gate2, eye = \
         _filter_inputs(arc, model, grid, sigma_meas)
+    n_cov = n_err if covariances else 0
     hist = FilterHistory(
-        x_pred=np.empty((n_read, len(x0))), P_pred=np.empty((n_read, n_err, n_err)),
-        x_filt=np.empty((n_read, len(x0))), P_filt=np.empty((n_read, n_err, n_err)),
-        Phi=np.empty((n_read, n_err, n_err)), innovation=np.empty(n_read), innovation_var=np.empty(n_read),
+        x_pred=np.empty((n_read, len(x0))), P_pred=np.empty((n_read, n_cov, n_cov)),
+        x_filt=np.empty((n_read, len(x0))), P_filt=np.empty((n_read, n_cov, n_cov)),
+        Phi=np.empty((n_read, n_cov, n_cov)), innovation=np.empty(n_read), innovation_var=np.empty(n_read),
         nis=np.empty(n_read), used=np.zeros(n_read, dtype=bool))
     if n_read <= 0:
         return hist
@@ -591,8 +594,9 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
             v[:, m:] = v[:, m - 1:m] if nm in ("b0", "b1", "r0", "r1", "sun", "bg", "sel") else 0.0
         trigger()
         xa, Pa, ra, xp, Pp, ph, nu, S, d2, use = res
-        xs_f.append(xa[:, :m].T.copy()), Ps_f.append(blocks(Pa, m))
-        xs_p.append(xp[:, :m].T.copy()), Ps_p.append(blocks(Pp, m)), phis.append(blocks(ph, m))
+        xs_f.append(xa[:, :m].T.copy()), xs_p.append(xp[:, :m].T.copy())
+        if covariances:
+            Ps_f.append(blocks(Pa, m)), Ps_p.append(blocks(Pp, m)), phis.append(blocks(ph, m))
         nus.append(nu[0, :m].copy()), Ss.append(S[0, :m].copy()), d2s.append(d2[0, :m].copy())
         uses.append(use[0, :m].copy())
         args[0][:, 0] = xa[:, m - 1]
@@ -600,23 +604,24 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
         args[2][0, 0] = ra[0, m - 1]
         if progress is not None:
             progress("ekf", start + int(np.sum(flag[:sl.stop])), arc.n)
-    xf, Pf, xp, Pp, ph = (np.concatenate(v) for v in (xs_f, Ps_f, xs_p, Ps_p, phis))
-    nu, S, d2, use = (np.concatenate(v) for v in (nus, Ss, d2s, uses))
+    xf, xp, nu, S, d2, use = (np.concatenate(v) for v in (xs_f, xs_p, nus, Ss, d2s, uses))
     rows = np.flatnonzero(flag > 0)                        # the steps that end on readings start .. stop-1
-    hist.x_pred[:], hist.P_pred[:] = xp[rows], Pp[rows]
-    hist.x_filt[:], hist.P_filt[:] = xf[rows], Pf[rows]
+    hist.x_pred[:], hist.x_filt[:] = xp[rows], xf[rows]
     hist.innovation[:], hist.innovation_var[:], hist.nis[:] = nu[rows], S[rows], d2[rows]
     hist.used[:] = use[rows] > 0.5
-    # the transition from reading i-1 to i: its step's, or the product of its steps' across a gap
-    firsts = np.concatenate([[0], rows[:-1] + 1])
-    hist.Phi[:] = ph[rows]
-    for row in np.flatnonzero(rows > firsts):
-        T = ph[firsts[row]]
-        for jj in range(firsts[row] + 1, rows[row] + 1):
-            T = ph[jj] @ T
-        hist.Phi[row] = T
-    if start == 0:
-        hist.Phi[0] = eye
+    if covariances:
+        Pf, Pp, ph = (np.concatenate(v) for v in (Ps_f, Ps_p, phis))
+        hist.P_pred[:], hist.P_filt[:] = Pp[rows], Pf[rows]
+        # the transition from reading i-1 to i: its step's, or the product of its steps' across a gap
+        firsts = np.concatenate([[0], rows[:-1] + 1])
+        hist.Phi[:] = ph[rows]
+        for row in np.flatnonzero(rows > firsts):
+            T = ph[firsts[row]]
+            for jj in range(firsts[row] + 1, rows[row] + 1):
+                T = ph[jj] @ T
+            hist.Phi[row] = T
+        if start == 0:
+            hist.Phi[0] = eye
     bad = ~(np.all(np.isfinite(hist.x_filt), axis=1) & np.all(np.isfinite(hist.P_filt), axis=(1, 2)))
     if bad.any():                                          # diverged: the rest is NaN
         i = int(np.argmax(bad))

@@ -8,7 +8,7 @@ conical shadow); see those modules for what each neglects.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -41,6 +41,9 @@ class Environment:
     b_gcrf_nT: np.ndarray
     sun_gcrf: np.ndarray
     eclipse: np.ndarray
+    #: the cubic splines of r, v and b, built on first use: a 24-h arc's 8640 samples take ~1.3 ms a spline,
+    #: and the windows interpolate ~14 times a window (~1.6 s of a day's run rebuilding them, measured)
+    _splines: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         n = np.shape(self.t_s)
@@ -68,17 +71,19 @@ class Environment:
                 f"expected times within [{lo:g}, {hi:g}] s of the environment, got [{t_new.min():g}, {t_new.max():g}] s"
             )
 
-        def cubic(y):
-            return CubicSpline(self.t_s, y, axis=0)(t_new)
+        def cubic(name):
+            if name not in self._splines:
+                self._splines[name] = CubicSpline(self.t_s, getattr(self, name), axis=0)
+            return self._splines[name](t_new)
 
         sun = np.stack([np.interp(t_new, self.t_s, self.sun_gcrf[:, i]) for i in range(3)], axis=1)
         sun /= np.linalg.norm(sun, axis=1, keepdims=True)
         return Environment(
             epoch0=self.epoch0,
             t_s=t_new,
-            r_gcrf_km=cubic(self.r_gcrf_km),
-            v_gcrf_km_s=cubic(self.v_gcrf_km_s),
-            b_gcrf_nT=cubic(self.b_gcrf_nT),
+            r_gcrf_km=cubic("r_gcrf_km"),
+            v_gcrf_km_s=cubic("v_gcrf_km_s"),
+            b_gcrf_nT=cubic("b_gcrf_nT"),
             sun_gcrf=sun,
             eclipse=np.interp(t_new, self.t_s, self.eclipse),
         )

@@ -1060,6 +1060,7 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     M, S = sol.layout.M, sol.layout.S
     has = (sol.layout.reading >= 0)
     xs = sol.x_slots.reshape(M * S, 7)
+    T_all = _theta_map(xs[:, :4]).reshape(M, S, 3, 4)             # every slot's attitude-error map at once
     out_att = np.empty((int(has.sum()), 3, 3))
     out_w = np.empty((int(has.sum()), 3))
     o = 0
@@ -1076,7 +1077,7 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
         Js = block[:, cols].toarray().reshape(S, 7, -1)[slots]      # (n, 7, c)
         Rc = root[cols]
         C = Rc @ Rc.T
-        A = np.concatenate([np.einsum("rij,rjc->ric", _theta_map(xs[m * S + slots, :4]), Js[:, :4]),
+        A = np.concatenate([np.einsum("rij,rjc->ric", T_all[m, slots], Js[:, :4]),
                             Js[:, 4:]], axis=1)                     # (n, 6, c): attitude error, then rate
         cov = np.einsum("ric,cd,rjd->rij", A, C, A, optimize=True)
         out_att[o:o + n] = cov[:, :3, :3]

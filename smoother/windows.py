@@ -336,7 +336,8 @@ def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inerti
     if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
         x0[:7] = sm.nodes_from_track(sm.Track(np.array([t_e]), x0[None, :7], m[None], c[None]),
                                      part.t_s[:1], arc, inertia, settings.max_step_s)[0]
-    hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s))
+    hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s),
+                              covariances=False)
     xf = hist.x_filt
     if not np.all(np.isfinite(xf)):
         return None
