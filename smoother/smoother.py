@@ -243,47 +243,39 @@ class _Problem:
     build_s: float = 0.0
     _lazy: dict = field(default_factory=dict, repr=False)
 
-    def linear_jacobians(self, w, p) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+    def linear_jacobians(self, w, p) -> tuple[sp.csr_matrix, sp.csc_matrix, sp.csr_matrix]:
         """J (of the stacked residuals E), G (of the continuity and norm constraints) and Jx (of the slot
         states, vec of (7, M S)) with respect to w: the covariances' linearisation.
 
-        One derivative pass through the intervals gives all three (`_make_interval_functions`'s third
-        function), in the lifted space where they are block-structured and cheap, then chained through
-        the copies (d wfull / d w).  Built on first use: the continuation's intermediate stages never
-        need it.  Evaluated into numpy buffers: CasADi's own sparse-matrix conversion of the ~1e6
-        nonzeros of a 1-h window took longer than the derivative pass's last third.
+        One derivative pass through the intervals gives all three: each interval's dense Jacobian block
+        (`_make_interval_functions`, mapped), placed block-diagonally and chained through the inputs'
+        dependence on the lifted unknowns, then through the copies (d wfull / d w).  Every derivative is
+        CasADi's; what is assembled here is only where the blocks go.
         """
-        sym = self.symbols
         if "linear" not in self._lazy:
-            both, args, continuity, readings, E_prior = sym["both"]
-            x_end, e_raw, xs = both(*args)
-            n_g, n_e = self.n_g, int(sym["E"].shape[0])
-            full = ca.jacobian(ca.vertcat(continuity(x_end), readings(e_raw), E_prior, ca.vec(xs)), sym["wfull"])
-            fn = ca.Function("jac_linear_lifted", [sym["x"], sym["p"]],
-                             [full[:n_g, :], full[n_g:n_g + n_e, :], full[n_g + n_e:, :]])
-            expand = ca.Function("jac_expand", [sym["w"], sym["p"]], [ca.jacobian(sym["wfull_of_w"], sym["w"])])
-            self._lazy["linear"] = [(f, f.buffer()) for f in (fn, expand)]
-        (fn, (buf, run)), (fx, (buf_x, run_x)) = self._lazy["linear"]
-        wf = np.array(self.expand_fn(w, p)).ravel()      # the solver's vector: w, its copies, the lifted residuals
-        p = np.ascontiguousarray(p, dtype=float).ravel()
-        w = np.ascontiguousarray(w, dtype=float).ravel()
-
-        def evaluate(f, b, go, ins):
-            outs = [np.empty(f.nnz_out(i)) for i in range(f.n_out())]
-            for i, a in enumerate(ins):
-                b.set_arg(i, memoryview(a))
-            for i, o in enumerate(outs):
-                b.set_res(i, memoryview(o))
-            go()
-            mats = []
-            for i, o in enumerate(outs):
-                s_ = f.sparsity_out(i)
-                mats.append(sp.csc_matrix((o, np.array(s_.row()), np.array(s_.colind())), shape=s_.shape))
-            return mats
-
-        D, = evaluate(fx, buf_x, run_x, [w, p])
-        G, J, Jx = (M @ D for M in evaluate(fn, buf, run, [wf, p]))
-        return J.tocsr(), G.tocsc(), Jx.tocsr()
+            self._lazy["linear"] = _linear_parts(*self.symbols["lin"])
+        L = self._lazy["linear"]
+        wf = np.array(self.expand_fn(w, p)).ravel()[:L["n_lifted"]]    # w, its copies (no lifted residuals)
+        ins = L["inputs"](wf, p)
+        A = sp.csc_matrix(ins[-1].sparse())                # d (x0, m, tau, k, c, d, fe) per interval / d wfull
+        vals, Jb = (np.array(v) for v in L["map"](*ins[:-1]))
+        M, S, n_in = L["M"], L["S"], L["n_in"]
+        n_out = 7 + 8 * S
+        rows = np.arange(n_out)[:, None, None] + n_out * np.arange(M)[None, None, :]
+        cols = np.arange(n_in)[None, :, None] + n_in * np.arange(M)[None, None, :]
+        block = sp.csr_matrix((Jb.reshape(n_out, M, n_in).transpose(0, 2, 1).ravel(),
+                               (np.broadcast_to(rows, (n_out, n_in, M)).ravel(),
+                                np.broadcast_to(cols, (n_out, n_in, M)).ravel())), shape=(n_out * M, n_in * M))
+        out = (block @ A).tocsr()                          # d (x_end, e, vec xs) per interval / d wfull
+        first = n_out * np.arange(M)[:, None]
+        x_end = vals[:7]
+        e_raw = vals[7:7 + S]
+        dg_dx, dg_dw, de_de, J_prior = (sp.csc_matrix(v.sparse()) for v in L["tail"](wf, p, x_end, e_raw))
+        G = dg_dx @ out[(first + np.arange(7)).ravel()] + dg_dw
+        J = sp.vstack([de_de @ out[(first + 7 + np.arange(S)).ravel()], J_prior])
+        Jx = out[(first + 7 + S + np.arange(7 * S)).ravel()]
+        D = sp.csc_matrix(L["expand"](w, p).sparse())
+        return (J @ D).tocsr(), (G @ D).tocsc(), (Jx @ D).tocsr()
 
     def strip(self) -> None:
         """Drop the solver and the CasADi functions, keeping the layout attributes (n_w, index, ...).
@@ -334,9 +326,12 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
-    (y − ŷ)·w, the slot function, output xs (7, S) slot states, and both in
-    one function (the linearisation: one derivative pass gives the
-    constraints', the residuals' and the slot states' Jacobians).
+    (y − ŷ)·w, the slot function, output xs (7, S) slot states, and the
+    Jacobian function: those outputs stacked (7 + 8 S) and their Jacobian
+    with respect to x0, m, tau, k, c, d, fe (the covariances' linearisation,
+    `_Problem.linear_jacobians`: built once per interval shape and shared by
+    every problem of that shape, where a Jacobian of the whole NLP's graph was
+    built anew for each).
     """
     x0 = ca.SX.sym("x0", 7)
     m = ca.SX.sym("m", 3)
@@ -384,8 +379,11 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
-    both = ca.Function("interval_both", args, [x, ca.vertcat(*es), xs])
-    return fit, slots, both
+    # the linearisation's: the outputs (x_end, e, vec xs) and their Jacobian with respect to the
+    # differentiable inputs (x0, m, tau, k, c, d, fe), one dense block per interval
+    outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
+    jac = ca.Function("interval_jac", args, [outs, ca.jacobian(outs, ca.vertcat(x0, m, tau, k, c, d, fe))])
+    return fit, slots, jac
 
 
 def eval_threads() -> int:
@@ -461,6 +459,31 @@ IPOPT_TOL = 1e-6
 OBJ_CHANGE_STOP = 1e-3
 
 
+def _linear_parts(interval_jac: ca.Function, M: int, S: int, threads: int, wfull, pvec, args: list, continuity,
+                  readings, E_prior, wvec, wfull_of_w) -> dict:
+    """What `_Problem.linear_jacobians` evaluates: cheap to build (no derivative of the dynamics in it).
+
+    ``inputs``: the intervals' arguments from (wfull, p) and the Jacobian of their differentiable
+    ones, stacked per interval, with respect to wfull (linear: scalings and copies); ``tail``: the
+    Jacobians of the constraints with respect to the intervals' end states and to wfull, of the
+    residuals with respect to the raw residuals (the robust kernel), and of the priors; ``expand``:
+    d wfull / d w (the copies).
+    """
+    diff = ca.vertcat(*(args[i] for i in (0, 1, 2, 3, 4, 14, 17)))       # x0, m, tau, k, c, d, fe: (n_in, M)
+    n_in = int(diff.shape[0])
+    XE = ca.MX.sym("XE", 7, M)
+    ER = ca.MX.sym("ER", S, M)
+    g, e = continuity(XE), readings(ER)
+    return {
+        "M": M, "S": S, "n_in": n_in, "n_lifted": int(wfull.shape[0]),
+        "map": interval_jac.map(M, "thread", threads) if threads > 1 else interval_jac.map(M),
+        "inputs": ca.Function("interval_inputs", [wfull, pvec], list(args) + [ca.jacobian(ca.vec(diff), wfull)]),
+        "tail": ca.Function("linear_tail", [wfull, pvec, XE, ER],
+                            [ca.jacobian(g, XE), ca.jacobian(g, wfull), ca.jacobian(e, ER), ca.jacobian(E_prior, wfull)]),
+        "expand": ca.Function("jac_expand", [wvec, pvec], [ca.jacobian(wfull_of_w, wvec)]),
+    }
+
+
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
            settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
            normals: tuple = (), nfe: int = 0, lifted_residuals: bool = False) -> _Problem:
@@ -481,7 +504,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     """
     t0 = time.perf_counter()
     nf = len(normals)
-    interval, interval_slots, interval_both = _interval_functions(inertia, S, n_steps, normals)
+    interval, interval_slots, interval_jac = _interval_functions(inertia, S, n_steps, normals)
     F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
     F_slots = interval_slots.map(M)
     X = ca.MX.sym("X", 7, M + 1)
@@ -653,10 +676,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
         symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E,
-                 # the linearisation's one pass (`_Problem.linear_jacobians`): the intervals' three outputs
-                 # from one mapped function, and how the constraints and the residuals are made of them
-                 "both": (interval_both.map(M, "thread", threads) if threads > 1 else interval_both.map(M), args,
-                          continuity, readings, E_prior)},
+                 # the linearisation (`_Problem.linear_jacobians`): the intervals' Jacobian blocks, their inputs,
+                 # and how the constraints and the residuals are made of the intervals' outputs
+                 "lin": (interval_jac, M, S, threads, wfull, pvec, args, continuity, readings, E_prior, wvec,
+                         wfull_of_w)},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
