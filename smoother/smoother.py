@@ -1435,12 +1435,34 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
             chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
             rigid_stage = False
+        rescue = None
+        if not sol.success and not last and not rigid_stage and prev is not None and prev.success:
+            # the open-loop propagation from the last stage led the solve astray (the flare case's 1920-s
+            # stage ran 60 iterations of O(1) attitude steps): start it again from the filter run on from the
+            # last stage, as a window starts.  Only as a rescue: started so on every stage, the filter's drift
+            # about the field direction led two slow rotators of the global-convergence sweep to white fits
+            # 180 deg off (docs/design/smoother.md)
+            from .windows import filter_track
+
+            track = filter_track(prev, arc, float(sub.t_s[-1]), inertia, st, sigma)
+            if track is not None:
+                sol_f = solve(sub, inertia, st, model, initial_from(prev, layout, model, arc, inertia,
+                                                                    settings.max_step_s, track=track),
+                              sigma, prior=prior, layout=layout)
+                chi2_f = robust_chi2(sol_f.e_raw[sol_f.layout.reading >= 0], sigma)
+                rescue = {"propagated_status": sol.status, "propagated_chi2_robust": chi2r,
+                          "propagated_iterations": sol.iterations, "propagated_solve_s": sol.solve_s,
+                          "filter_status": sol_f.status, "filter_chi2_robust": chi2_f, "kept": False}
+                if sol_f.success and chi2_f < chi2r:
+                    sol, chi2r, rescue["kept"] = sol_f, chi2_f, True
         white = rigid_stage and white_fit          # False after a fallback: the stage is no longer rigid
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
                        "chi2": sol.chi2, "chi2_robust": chi2r, "n_readings": n_read, "build_s": sol.build_s,
                        "solve_s": sol.solve_s, "success": sol.success})
         if fallback is not None:
             stages[-1]["rigid_fallback"] = fallback
+        if rescue is not None:
+            stages[-1]["filter_rescue"] = rescue
         if rigid_stage:
             stages[-1]["model"] = "rigid"
         if progress is not None:
@@ -1690,7 +1712,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                  "cost_history": sd.history},
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
-        "solve_s": sum(s["solve_s"] for a in attempts for s in a["stages"]),
+        "solve_s": sum(_stage_solve_s(s) for a in attempts for s in a["stages"]),
         "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record,
         "panels": settings.panels,
     }
@@ -1709,6 +1731,12 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+def _stage_solve_s(stage: dict) -> float:
+    """A stage's solve time with the attempts it replaced (a rigid fit that fell back, a propagated start rescued)."""
+    return (stage["solve_s"] + stage.get("rigid_fallback", {}).get("rigid_solve_s", 0.0)
+            + stage.get("filter_rescue", {}).get("propagated_solve_s", 0.0))
 
 
 def _weak_fraction(sol: Solution, arc: Arc) -> float:

@@ -556,6 +556,25 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
 
 
 @pytest.mark.slow
+def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter():
+    """The shipped flare case: the 1920-s stage started from the 960-s stage's open-loop propagation ran
+    to its iteration limit (60, robust chi2/n 2.4); started again from the filter run on from the 960-s
+    stage it converges, and the arc ends where it ended before the rescue existed (0.268 deg RMS)."""
+    from pathlib import Path
+
+    case = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
+    arc, truth = build_arc(case), read_truth(case.folder / "truth.csv")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    rescued = [s for a in est.stats["attempts"] for s in a["stages"] if "filter_rescue" in s]
+    assert rescued and rescued[0]["filter_rescue"]["kept"], rescued
+    assert rescued[0]["filter_rescue"]["propagated_status"] == "Maximum_Iterations_Exceeded"
+    assert rescued[0]["success"] and rescued[0]["chi2_robust"] < rescued[0]["filter_rescue"]["propagated_chi2_robust"]
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
+
+
+@pytest.mark.slow
 def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
     """Global-convergence draw 37 (|ω| 0.26 deg/s, 1 h, model-consistent): the first start converges 75 deg
     off with the random walks at robust chi2/n 0.92, weakly determined about the field; the second start
