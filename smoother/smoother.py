@@ -301,17 +301,21 @@ MAX_CACHED_PROBLEMS = 8
 _INTERVALS: dict = {}
 
 
-def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ...]:
-    """`_make_interval_functions`, built once per shape."""
-    key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals))
+def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (),
+                        jacobian: bool = False) -> tuple[ca.Function, ...]:
+    """`_make_interval_functions`, built once per shape; with ``jacobian`` its Jacobian function alone,
+    built on first use (a shape's continuation stages never linearise; its SX Jacobian costs several
+    times the fit and slot functions)."""
+    key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals), bool(jacobian))
     if key not in _INTERVALS:
         while len(_INTERVALS) >= 4 * MAX_CACHED_PROBLEMS:
             _INTERVALS.pop(next(iter(_INTERVALS)))
-        _INTERVALS[key] = _make_interval_functions(inertia, S, P, normals)
+        _INTERVALS[key] = _make_interval_functions(inertia, S, P, normals, jacobian)
     return _INTERVALS[key]
 
 
-def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = ()) -> tuple[ca.Function, ...]:
+def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (),
+                             jacobian: bool = False) -> tuple[ca.Function, ...]:
     """One shooting interval: P RK4 steps from x0, and the states and residuals at its S slots.
 
     Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, h the
@@ -326,12 +330,12 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
-    (y − ŷ)·w, the slot function, output xs (7, S) slot states, and the
-    Jacobian function: those outputs stacked (7 + 8 S) and their Jacobian
-    with respect to x0, m, tau, k, c, d, fe (the covariances' linearisation,
-    `_Problem.linear_jacobians`: built once per interval shape and shared by
-    every problem of that shape, where a Jacobian of the whole NLP's graph was
-    built anew for each).
+    (y − ŷ)·w, and the slot function, output xs (7, S) slot states; with
+    ``jacobian`` instead the 1-tuple of the Jacobian function: those outputs
+    stacked (7 + 8 S) and their Jacobian with respect to x0, m, tau, k, c,
+    d, fe (the covariances' linearisation, `_Problem.linear_jacobians`: built
+    once per interval shape and shared by every problem of that shape, where
+    a Jacobian of the whole NLP's graph was built anew for each).
     """
     x0 = ca.SX.sym("x0", 7)
     m = ca.SX.sym("m", 3)
@@ -377,13 +381,14 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
         yhat = dyn.reading(q[:, s], bs[:, s] + fe, oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
         es.append(w[s] * (y[s] - yhat))
     args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
+    if jacobian:
+        # the outputs (x_end, e, vec xs) and their Jacobian with respect to the differentiable inputs
+        # (x0, m, tau, k, c, d, fe): one dense block per interval
+        outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
+        return (ca.Function("interval_jac", args, [outs, ca.jacobian(outs, ca.vertcat(x0, m, tau, k, c, d, fe))]),)
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
-    # the linearisation's: the outputs (x_end, e, vec xs) and their Jacobian with respect to the
-    # differentiable inputs (x0, m, tau, k, c, d, fe), one dense block per interval
-    outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
-    jac = ca.Function("interval_jac", args, [outs, ca.jacobian(outs, ca.vertcat(x0, m, tau, k, c, d, fe))])
-    return fit, slots, jac
+    return fit, slots
 
 
 def eval_threads() -> int:
@@ -459,7 +464,7 @@ IPOPT_TOL = 1e-6
 OBJ_CHANGE_STOP = 1e-3
 
 
-def _linear_parts(interval_jac: ca.Function, M: int, S: int, threads: int, wfull, pvec, args: list, continuity,
+def _linear_parts(shape: tuple, M: int, S: int, threads: int, wfull, pvec, args: list, continuity,
                   readings, E_prior, wvec, wfull_of_w) -> dict:
     """What `_Problem.linear_jacobians` evaluates: cheap to build (no derivative of the dynamics in it).
 
@@ -469,6 +474,7 @@ def _linear_parts(interval_jac: ca.Function, M: int, S: int, threads: int, wfull
     residuals with respect to the raw residuals (the robust kernel), and of the priors; ``expand``:
     d wfull / d w (the copies).
     """
+    interval_jac, = _interval_functions(*shape, jacobian=True)
     diff = ca.vertcat(*(args[i] for i in (0, 1, 2, 3, 4, 14, 17)))       # x0, m, tau, k, c, d, fe: (n_in, M)
     n_in = int(diff.shape[0])
     XE = ca.MX.sym("XE", 7, M)
@@ -504,7 +510,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     """
     t0 = time.perf_counter()
     nf = len(normals)
-    interval, interval_slots, interval_jac = _interval_functions(inertia, S, n_steps, normals)
+    interval, interval_slots = _interval_functions(inertia, S, n_steps, normals)
     F = interval.map(M, "thread", threads) if threads > 1 else interval.map(M)
     F_slots = interval_slots.map(M)
     X = ca.MX.sym("X", 7, M + 1)
@@ -675,11 +681,10 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         g_fn=ca.Function("g", [wvec, pvec], [g_u]),
         expand_fn=expand,
         pnames=list(P.keys()), pshapes=[P[n].shape for n in P], patterns=patterns, wshapes=shapes,
-        symbols={"w": wvec, "p": pvec, "wfull": wfull, "x": x_nlp, "wfull_of_w": wfull_of_w, "E": E,
-                 # the linearisation (`_Problem.linear_jacobians`): the intervals' Jacobian blocks, their inputs,
-                 # and how the constraints and the residuals are made of the intervals' outputs
-                 "lin": (interval_jac, M, S, threads, wfull, pvec, args, continuity, readings, E_prior, wvec,
-                         wfull_of_w)},
+        # the linearisation's ingredients (`_Problem.linear_jacobians`): the intervals' shape, their inputs,
+        # and how the constraints and the residuals are made of the intervals' outputs
+        symbols={"lin": ((inertia, S, n_steps, normals), M, S, threads, wfull, pvec, args, continuity, readings,
+                         E_prior, wvec, wfull_of_w)},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
