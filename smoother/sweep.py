@@ -79,7 +79,7 @@ TLE_ALONG_TRACK_AT_EPOCH_KM = 1.0
 TLE_ALONG_TRACK_RATE_KM_PER_DAY = 2.0
 
 #: Columns that differ between two runs of the same inputs (timings, where it ran).
-VOLATILE_COLUMNS = ("wall_s", "sim_wall_s", "worker")
+VOLATILE_COLUMNS = ("wall_s", "sim_wall_s", "worker", "seed_s", "solve_s")
 
 #: Columns of results.csv before and after the parameter columns (interface: add at the end only).
 _HEAD_COLUMNS = ("key", "point", "draw", "replicate", "method", "sim_seed")
@@ -88,6 +88,9 @@ _TAIL_COLUMNS = (
     "att_rms_deg", "att_p95_deg", "att_max_deg", "rate_rms_deg_s", "k_rel_err", "bias_rms_err_nT",
     "dipole_rms_err_Am2", "nees_mean", "nees_frac_95", "sigma_att_median_deg", "sigma_att_rms_deg",
     "converged_1deg", "residual_rms", "iterations", "wall_s", "sim_wall_s", "worker",
+    # how the smoother got there: the DE seed's and the solves' wall time, the seed candidates started,
+    # the continuation stages restarted from the filter (`smoother.continuation`), re-seeded windows
+    "seed_s", "solve_s", "attempts", "rescued_stages", "reseeds",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -765,6 +768,20 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"[:500] + where
 
 
+def _solver_columns(stats: dict) -> dict:
+    """The trailing columns on how a smoother run got its answer (empty for the filters)."""
+    attempts = stats.get("attempts") or []
+    stages = [st for a in attempts for st in a.get("stages", [])]
+    windows = stats.get("windows") or []
+    if not attempts and not windows:
+        return {}
+    return {"seed_s": stats.get("seed", {}).get("wall_s"), "solve_s": stats.get("solve_s"),
+            "attempts": len(attempts) if attempts else None,
+            "rescued_stages": sum(bool(st.get("filter_rescue", {}).get("kept")) for st in stages),
+            "reseeds": sum(e.get("kind") == "re-seed" for e in stats.get("events", []) if isinstance(e, dict))
+            if windows else None}
+
+
 def run_task(task: Task) -> dict:
     """Simulate, estimate and evaluate one run; the row of the table (never raises for a failed run)."""
     from .case import load_case
@@ -790,6 +807,7 @@ def run_task(task: Task) -> dict:
             row["wall_s"] = time.perf_counter() - tick
             row.update(outcome="ok" if est.success else "rejected", status=est.status,
                        residual_rms=est.residual_rms, iterations=est.stats.get("iterations"))
+            row.update(_solver_columns(est.stats))
             truth = read_truth(Path(tmp) / "truth.csv")
     except Exception as exc:  # a failed run is a row, never a crashed sweep
         row.update(outcome="error", error=_one_line(exc))

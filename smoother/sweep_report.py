@@ -60,7 +60,7 @@ SUMMARY_METRICS = (
 PERCENTILES = (5, 50, 95)
 _NUMERIC = {m for m, *_ in SUMMARY_METRICS} | {
     "point", "draw", "replicate", "sim_seed", "readings", "duration_s", "nees_frac_95", "sigma_att_median_deg",
-    "residual_rms", "iterations", "sim_wall_s"}
+    "residual_rms", "iterations", "sim_wall_s", "seed_s", "solve_s", "attempts", "rescued_stages", "reseeds"}
 _BINS = 6   # bins of a Monte Carlo parameter in its figure
 
 
