@@ -42,7 +42,7 @@ class Environment:
     sun_gcrf: np.ndarray
     eclipse: np.ndarray
     #: the cubic splines of r, v and b, built on first use: a 24-h arc's 8640 samples take ~1.3 ms a spline,
-    #: and the windows interpolate ~14 times a window (~1.6 s of a day's run rebuilding them, measured)
+    #: and the windows interpolate ~14 times a window (~1.6 s of a day's run rebuilding them, from a profile)
     _splines: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
