@@ -301,6 +301,11 @@ MAX_CACHED_PROBLEMS = 8
 _INTERVALS: dict = {}
 
 
+#: Positions of the differentiable inputs x0, m, tau, k, c, d, fe in an interval function's arguments
+#: (`_make_interval_functions`; `_build` passes its per-interval expressions in the same order)
+_DIFF_ARGS = (0, 1, 2, 3, 4, 14, 17)
+
+
 def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (),
                         jacobian: bool = False) -> tuple[ca.Function, ...]:
     """`_make_interval_functions`, built once per shape; with ``jacobian`` its Jacobian function alone,
@@ -385,7 +390,8 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
         # the outputs (x_end, e, vec xs) and their Jacobian with respect to the differentiable inputs
         # (x0, m, tau, k, c, d, fe): one dense block per interval
         outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
-        return (ca.Function("interval_jac", args, [outs, ca.jacobian(outs, ca.vertcat(x0, m, tau, k, c, d, fe))]),)
+        din = ca.vertcat(*(args[i] for i in _DIFF_ARGS))
+        return (ca.Function("interval_jac", args, [outs, ca.jacobian(outs, din)]),)
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
     return fit, slots
@@ -475,7 +481,7 @@ def _linear_parts(shape: tuple, M: int, S: int, threads: int, wfull, pvec, args:
     d wfull / d w (the copies).
     """
     interval_jac, = _interval_functions(*shape, jacobian=True)
-    diff = ca.vertcat(*(args[i] for i in (0, 1, 2, 3, 4, 14, 17)))       # x0, m, tau, k, c, d, fe: (n_in, M)
+    diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                   # x0, m, tau, k, c, d, fe: (n_in, M)
     n_in = int(diff.shape[0])
     XE = ca.MX.sym("XE", 7, M)
     ER = ca.MX.sym("ER", S, M)
@@ -1083,7 +1089,6 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     """
     if sol.slot_cov is not None and root is sol.root:
         return sol.slot_cov
-    prob = sol.problem
     Jx = linearisation(sol)["Jx"]                       # (7 M S, n_w); xs is vec'd column-major: (7, M S)
     M, S = sol.layout.M, sol.layout.S
     has = (sol.layout.reading >= 0)
