@@ -551,7 +551,10 @@ def _fig_cost(ctx: _Context) -> None:
                        label=f"{r.method}: attempt {a.get('candidate', '?')} ({a.get('status', '')})")
             for x, y, g in zip(L, c2, stages):
                 if np.isfinite(x) and np.isfinite(y):
-                    ax2.annotate(f"{g.get('iterations', '?')} it", (x, y), textcoords="offset points",
+                    fr = g.get("filter_rescue") or {}
+                    text = f"{g.get('iterations', '?')} it" if not fr.get("kept") else \
+                        f"{fr.get('propagated_iterations', '?')} + {g.get('iterations', '?')} it (restarted from the filter)"
+                    ax2.annotate(text, (x, y), textcoords="offset points",
                                  xytext=(4, 4), fontsize=7, color=_color(r.method))
             any_stage = True
     if any_de:
@@ -565,6 +568,9 @@ def _fig_cost(ctx: _Context) -> None:
     ax.set_title("seed: cost over the DE generations", fontsize=10)
     if any_stage:
         ax2.set_xlabel("arc length solved in the continuation stage (s)")
+        from matplotlib.ticker import NullFormatter
+
+        ax2.xaxis.set_minor_formatter(NullFormatter())        # the minor labels 3x10², 4x10², ... ran together
         ax2.set_ylabel("χ² per reading after the stage")
         ax2.axhline(1.0, color="0.3", ls=":", lw=1)
         ax2.legend(fontsize=7)
