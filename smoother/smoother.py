@@ -1225,7 +1225,7 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
 
     Nodes inside the previous span take its state at the nearest slot.  Later
     nodes come from ``track`` when given (a filter run on from the previous
-    solution's end: `windows.filter_track`), else they are propagated from its
+    solution's end: `filter_track`), else they are propagated from its
     last state with its last dipole.  k is kept; bias and dipole knots are
     interpolated inside the previous span, and beyond it taken from the track
     or held constant.
@@ -1452,8 +1452,6 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             # last stage, as a window starts.  Only as a rescue: started so on every stage, the filter's drift
             # about the field direction led two slow rotators of the global-convergence sweep to white fits
             # 180 deg off (docs/design/smoother.md)
-            from .windows import filter_track
-
             track = filter_track(prev, arc, float(sub.t_s[-1]), inertia, st, sigma)
             if track is not None:
                 sol_f = solve(sub, inertia, st, model, initial_from(prev, layout, model, arc, inertia,
@@ -1793,6 +1791,61 @@ SEED_RMS_HOPELESS = 4.0
 #: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones
 #: at 1-7 with the flare case's drifting bias and varying dipole (docs/design/smoother.md).
 STAGE_CHI2 = 10.0
+
+
+def filter_track(prev: Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, settings: SmootherSettings,
+                 sigma: float) -> Track | None:
+    """The filter run on from a solution's last node to ``stop_s``: the warm start of a new span.
+
+    Starts from the previous solution's state, k, offsets, dipole and faces
+    at its last node, with their covariance there (the smoothed estimate at a
+    window's end is its filtered one), and runs the filter of the same
+    process model (random walks, or the faces) over the new readings.  Its
+    posterior trajectory starts the nodes past the previous span: open-loop
+    propagation over the ~3000 s of a window's new data loses the basin, so
+    without it the span must be reached in stages (`_stage_stops`).
+    None when there are fewer than two new readings.
+    """
+    from . import ekf
+
+    t_e = float(prev.layout.node_t_s[-1])
+    part = arc.slice(t_e, stop_s)
+    if part.n < 2:
+        return None
+    es = filter_settings(settings)
+    fm = ekf.filter_model(es, "panels" if prev.model.n_faces else "walk")
+    L = fm.layout
+    A = _z0_map(prev, t_e)                   # z = (q, ω, k, c, m, faces, field error) at t_e
+    z = A @ prev.w_opt
+    AS = A @ covariance_root(prev)
+    cz = AS @ AS.T
+    q, k, c, m = z[:4] / np.linalg.norm(z[:4]), float(z[7]), z[8:11], z[11:14]
+    # z -> the filter's error state: θ = T(q) dq, ω, m, ΔB = c / k (k held by the filter), faces
+    Bm = np.zeros((L.n_err, len(z)))
+    Bm[ekf.TH, 0:4] = _theta_map(q)
+    Bm[ekf.W, 4:7] = np.eye(3)
+    Bm[ekf.M, 11:14] = np.eye(3)
+    Bm[ekf.B, 8:11] = np.eye(3) / k
+    Bm[ekf.B, 7] = -c / k ** 2
+    if L.faces is not None:
+        Bm[L.faces, 14:14 + 3 * prev.model.n_faces] = np.eye(3 * prev.model.n_faces)
+    x0, P0 = fm.extend(np.concatenate([q, z[4:7], m, c / k]), np.zeros((ekf.N_ERR, ekf.N_ERR)))
+    covered = np.flatnonzero(np.any(Bm != 0.0, axis=1))
+    P0[np.ix_(covered, covered)] = (Bm @ cz @ Bm.T)[np.ix_(covered, covered)]
+    if L.faces is not None:
+        x0[L.nominal(L.faces)] = np.asarray(prev.d_faces, float).ravel()
+    if L.mdot is not None and prev.model.dipole != "none" and len(prev.model.dipole_knots_s) > 1:
+        tk = prev.model.dipole_knots_s
+        x0[L.nominal(L.mdot)] = (prev.m_knots[-1] - prev.m_knots[-2]) / (tk[-1] - tk[-2])
+    if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
+        x0[:7] = nodes_from_track(Track(np.array([t_e]), x0[None, :7], m[None], c[None]),
+                                     part.t_s[:1], arc, inertia, settings.max_step_s)[0]
+    hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s),
+                              covariances=False)
+    xf = hist.x_filt
+    if not np.all(np.isfinite(xf)):
+        return None
+    return Track(t_s=part.t_s, x=xf[:, :7], m=xf[:, 7:10], c=k * xf[:, 10:13])
 
 
 def filter_settings(settings: SmootherSettings):

@@ -10,7 +10,7 @@ before.  Per segment:
    DE seed, continuation, acceptance), then re-solved on the window grid;
 2. each next window is warm-started from the last (`smoother.initial_from`;
    its new span from the filter run on from the last window's end,
-   `filter_track`, or in stages when that start fails) and carries the
+   `smoother.filter_track`, or in stages when that start fails) and carries the
    *filtered* arrival cost of the last at its start
    (`smoother.arrival_prior`: the information of the readings before the
    start only, so the overlap is not counted twice);
@@ -289,61 +289,6 @@ def _arrival_chi2(sol: sm.Solution, prior: sm.Prior) -> tuple[float, int]:
     return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
 
 
-def filter_track(prev: sm.Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, settings: SmootherSettings,
-                 sigma: float) -> sm.Track | None:
-    """The filter run on from the previous window's last node to ``stop_s``: the warm start of the new span.
-
-    Starts from the previous solution's state, k, offsets, dipole and faces
-    at its last node, with their covariance there (the smoothed estimate at a
-    window's end is its filtered one), and runs the filter of the same
-    process model (random walks, or the faces) over the new readings.  Its
-    posterior trajectory starts the nodes past the previous span: open-loop
-    propagation over the ~3000 s of a window's new data loses the basin, so
-    without it the span must be reached in stages (`_stage_stops`).
-    None when there are fewer than two new readings.
-    """
-    from . import ekf
-
-    t_e = float(prev.layout.node_t_s[-1])
-    part = arc.slice(t_e, stop_s)
-    if part.n < 2:
-        return None
-    es = sm.filter_settings(settings)
-    fm = ekf.filter_model(es, "panels" if prev.model.n_faces else "walk")
-    L = fm.layout
-    A = sm._z0_map(prev, t_e)                   # z = (q, ω, k, c, m, faces, field error) at t_e
-    z = A @ prev.w_opt
-    AS = A @ sm.covariance_root(prev)
-    cz = AS @ AS.T
-    q, k, c, m = z[:4] / np.linalg.norm(z[:4]), float(z[7]), z[8:11], z[11:14]
-    # z -> the filter's error state: θ = T(q) dq, ω, m, ΔB = c / k (k held by the filter), faces
-    Bm = np.zeros((L.n_err, len(z)))
-    Bm[ekf.TH, 0:4] = sm._theta_map(q)
-    Bm[ekf.W, 4:7] = np.eye(3)
-    Bm[ekf.M, 11:14] = np.eye(3)
-    Bm[ekf.B, 8:11] = np.eye(3) / k
-    Bm[ekf.B, 7] = -c / k ** 2
-    if L.faces is not None:
-        Bm[L.faces, 14:14 + 3 * prev.model.n_faces] = np.eye(3 * prev.model.n_faces)
-    x0, P0 = fm.extend(np.concatenate([q, z[4:7], m, c / k]), np.zeros((ekf.N_ERR, ekf.N_ERR)))
-    covered = np.flatnonzero(np.any(Bm != 0.0, axis=1))
-    P0[np.ix_(covered, covered)] = (Bm @ cz @ Bm.T)[np.ix_(covered, covered)]
-    if L.faces is not None:
-        x0[L.nominal(L.faces)] = np.asarray(prev.d_faces, float).ravel()
-    if L.mdot is not None and prev.model.dipole != "none" and len(prev.model.dipole_knots_s) > 1:
-        tk = prev.model.dipole_knots_s
-        x0[L.nominal(L.mdot)] = (prev.m_knots[-1] - prev.m_knots[-2]) / (tk[-1] - tk[-2])
-    if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
-        x0[:7] = sm.nodes_from_track(sm.Track(np.array([t_e]), x0[None, :7], m[None], c[None]),
-                                     part.t_s[:1], arc, inertia, settings.max_step_s)[0]
-    hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s),
-                              covariances=False)
-    xf = hist.x_filt
-    if not np.all(np.isfinite(xf)):
-        return None
-    return sm.Track(t_s=part.t_s, x=xf[:, :7], m=xf[:, 7:10], c=k * xf[:, 10:13])
-
-
 def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float]:
     """Intermediate ends between what the last window solved and this window's end (doubling steps)."""
     stops, step = [], extend_s
@@ -410,7 +355,7 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
             return chi2r, a2, dof, trouble
 
         t_f = time.perf_counter()
-        track = filter_track(prev, arc, w.stop_s, inertia, settings, sigma)
+        track = sm.filter_track(prev, arc, w.stop_s, inertia, settings, sigma)
         record["filter_s"] = time.perf_counter() - t_f
         if track is not None:
             init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s, track=track)

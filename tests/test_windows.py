@@ -142,7 +142,7 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     sub = arc.slice(w0.start_s, w0.stop_s)
     layout, model = wn._layout(sub, w0, settings), wn._model(w0, settings, "constant")
     sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0, layout=layout)
-    track = wn.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0)
+    track = sm.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0)
     t_e = sol.layout.node_t_s[-1]
     assert track.t_s[0] == pytest.approx(t_e) and track.t_s[-1] == pytest.approx(w1.stop_s)
     # it starts where the solution ends, with its covariance: within the solution's sigma there (after the
