@@ -64,6 +64,15 @@ def _progress_printer(stream=sys.stderr):
     return show
 
 
+#: Threads of the BLAS libraries (numpy's, scipy's) while a method runs.  OpenBLAS sizes its reduction blocks
+#: by its thread count, so the rounding, and on an ill-conditioned arc the answer, followed the machine: a
+#: slow-rotating 6U of the varied missions ended 84 deg off with two threads and 90 deg off, another wrong
+#: basin, with one (the sweeps' workers run one, as Dask sets it).  One thread is also faster here, where
+#: CasADi evaluates the shooting intervals on the cores (`smoother.eval_threads`): the first 4 h of the
+#: 24-h case 44 s against 47 s, the 1-h arc 9.4 s either way (docs/design/smoother.md).
+BLAS_THREADS = 1
+
+
 def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, resume: bool = False):
     """Run one method on an arc; returns its `Estimate`, with its observability in ``stats``.
 
@@ -72,10 +81,16 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
     given) and with ``resume`` continues from them.  Every method's result is
     assessed by `observability.assess` (``stats["observability"]``; a weakly
     determined result adds its sentence to ``stats["warnings"]``).
+
+    Runs with the BLAS libraries on one thread (`BLAS_THREADS`): the answer
+    then does not depend on the machine's core count, and it is faster.
     """
+    from threadpoolctl import threadpool_limits
+
     from .observability import assess
 
-    est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
+    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+        est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
     if len(est.t_s):
         obs = assess(est, arc)
         est.stats["observability"] = obs

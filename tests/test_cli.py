@@ -162,3 +162,29 @@ def test_the_progress_line_of_a_stage_shows_the_robust_chi_square_and_the_model(
     assert lines[0] == ("  smoother: 960 s solved, rigid model, Solve_Succeeded, 38 iterations, chi2/n 162 "
                         "(robust 3.72, the acceptance test's)")
     assert lines[1].startswith("  smoother: 1920 s solved, Solve_Succeeded,") and "robust 1" in lines[1]
+
+
+def test_methods_run_with_the_blas_libraries_on_one_thread(monkeypatch):
+    # OpenBLAS's rounding follows its thread count; `estimate` pins it so that the answer does not follow the
+    # machine's cores (a slow 6U of the varied missions ended in another wrong basin with one thread than two)
+    import types
+
+    from threadpoolctl import threadpool_info
+
+    from smoother import pipeline
+
+    def blas_threads():
+        return [m["num_threads"] for m in threadpool_info() if m["user_api"] == "blas"]
+
+    seen = {}
+
+    def fake_estimate(*args, **kwargs):
+        seen["during"] = blas_threads()
+        return types.SimpleNamespace(t_s=[], stats={})
+
+    monkeypatch.setattr(pipeline, "_estimate", fake_estimate)
+    before = blas_threads()
+    pipeline.estimate(None, None, "smoother")
+    assert seen["during"], "numpy's BLAS was not found by threadpoolctl"
+    assert all(n == pipeline.BLAS_THREADS for n in seen["during"])
+    assert blas_threads() == before                  # restored afterwards
