@@ -89,8 +89,9 @@ _TAIL_COLUMNS = (
     "dipole_rms_err_Am2", "nees_mean", "nees_frac_95", "sigma_att_median_deg", "sigma_att_rms_deg",
     "converged_1deg", "residual_rms", "iterations", "wall_s", "sim_wall_s", "worker",
     # how the smoother got there: the DE seed's and the solves' wall time, the seed candidates started,
-    # the continuation stages restarted from the filter (`smoother.continuation`), re-seeded windows
-    "seed_s", "solve_s", "attempts", "rescued_stages", "reseeds",
+    # the continuation stages restarted from the filter (`smoother.continuation`), re-seeded windows,
+    # the process model of the answer
+    "seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -779,7 +780,15 @@ def _solver_columns(stats: dict) -> dict:
             "attempts": len(attempts) if attempts else None,
             "rescued_stages": sum(bool(st.get("filter_rescue", {}).get("kept")) for st in stages),
             "reseeds": sum(e.get("kind") == "re-seed" for e in stats.get("events", []) if isinstance(e, dict))
-            if windows else None}
+            if windows else None,
+            "model": None if windows else _answer_model(stats)}
+
+
+def _answer_model(stats: dict) -> str:
+    """The process model of a batch answer: rigid (`smoother._rigid_check`'s choice), else panels or walk."""
+    if (stats.get("model_choice") or {}).get("chosen") == "rigid":
+        return "rigid"
+    return "panels" if stats.get("panels") == "on" else "walk"
 
 
 def run_task(task: Task) -> dict:
