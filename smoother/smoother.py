@@ -1672,6 +1672,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                               + ("the rigid model, white noise" if rigid_white else
                                  f"robust chi2/n {chi2r:.4g} against {best[1]:.4g}"))
             best = (sol, chi2r, rank, stages)
+            best_from = (start, cand.covered_s)
         if second is not None:
             break                # the second opinion is in, whatever it says
         if not whole:
@@ -1713,6 +1714,20 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             events.append(f"rigid model kept: robust chi2/n {choice['rigid_chi2_robust']:.3g} is white noise "
                           f"(limit {choice['limit']:.3g}); the random-walk model gave "
                           f"{choice['flexible_chi2_robust']:.3g}")
+    faces = None
+    if accepted and (choice is None or choice["chosen"] != "rigid") and chooser.record is not None \
+            and chooser.record["chosen"] == "walk":
+        # the filter bank's likelihood chose the walk; the smoother's own fits decide (a slow 6U of a varied-missions
+        # sweep: the walk fitted white 90 deg off, the faces 0.36 deg, where the bank preferred the walk by 16)
+        sol, chi2r, settings, faces = _faces_check(sol, chi2r, best_from, arc, inertia, settings, sigma, dipole,
+                                                   progress, attempts)
+        if faces["chosen"] == "panels":
+            white_fits = []           # the walk's fits: another model's, not other answers of this one
+            events.append(f"process model by the smoother's fits: panels (robust chi2 + 2 effective parameters "
+                          f"{faces['panels_score']:.1f} against the walk's {faces['walk_score']:.1f})")
+        else:
+            events.append(f"process model by the smoother's fits: walk (score {faces['walk_score']:.1f} against "
+                          f"the panels' {faces['panels_score']:.1f}; " + faces.get("why", "") + ")")
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
         "n_readings": int(np.sum(sol.layout.reading >= 0)),
@@ -1721,7 +1736,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),
         "solve_s": sum(_stage_solve_s(s) for a in attempts for s in a["stages"]),
-        "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record,
+        "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record, "faces_check": faces,
         "panels": settings.panels,
     }
     ambiguity = distinct_white_fits(white_fits, sol.x_nodes[:, :4]) if accepted else None
@@ -1745,6 +1760,55 @@ def _stage_solve_s(stage: dict) -> float:
     """A stage's solve time with the attempts it replaced (a rigid fit that fell back, a propagated start rescued)."""
     return (stage["solve_s"] + stage.get("rigid_fallback", {}).get("rigid_solve_s", 0.0)
             + stage.get("filter_rescue", {}).get("propagated_solve_s", 0.0))
+
+
+def effective_parameters(sol: Solution) -> float:
+    """The readings' effective number of parameters, tr(H): the sum of their leverages at the solution.
+
+    H = J_r Z (Zᵀ JᵀJ Z)⁻¹ Zᵀ J_rᵀ over the readings' rows J_r of the Jacobian (the priors' rows are the
+    rest of J), so a parameter the priors hold counts less than one (Hastie & Tibshirani's degrees of
+    freedom of a penalised fit).  From the covariance root (`covariance_root`, cached).
+    """
+    lin = linearisation(sol)
+    rows = np.flatnonzero(sol.layout.reading.ravel() >= 0)
+    B = np.asarray(lin["J"][rows] @ covariance_root(sol))
+    return float(np.sum(B * B))
+
+
+def fit_score(sol: Solution, sigma: float) -> float:
+    """Akaike's criterion of a fit with its effective parameters: robust chi-square + 2 tr(H), lower is better."""
+    e = sol.e_raw[sol.layout.reading >= 0] / sigma
+    return float(np.sum(np.minimum(e * e, 25.0)) + 2.0 * effective_parameters(sol))
+
+
+def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inertia: dyn.Inertia,
+                 settings: SmootherSettings, sigma: float, dipole: str, progress, attempts: list):
+    """Solve the arc again with the faces (``panels = "on"``) from the answer's seed; keep the better fit.
+
+    Better by `fit_score` (Akaike's criterion with the effective parameters), among fits that converged
+    over the whole arc within ``chi2_accept``.  The faces' continuation is recorded as one more attempt.
+    Returns the kept solution, its robust chi2/n, the settings it was made with and the record.
+    """
+    start, covered_s = best_from
+    alt_settings = dataclasses.replace(settings, panels="on")
+    alt, stages = continuation(arc, inertia, alt_settings, start, float(arc.t_s[0]), covered_s, sigma, dipole,
+                               progress=progress)
+    has = alt.layout.reading >= 0
+    alt_chi2 = robust_chi2(alt.e_raw[has], sigma)
+    whole = not stages[-1].get("abandoned", False)
+    attempts.append({"candidate": "faces", "seed_rms": float("nan"), "chi2": alt.chi2, "chi2_robust": alt_chi2,
+                     "status": alt.status, "stages": stages, "whole_arc": whole})
+    record = {"walk_chi2_robust": chi2r, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
+              "walk_score": fit_score(sol, sigma), "chosen": "walk"}
+    if not (whole and alt.success and alt_chi2 <= settings.chi2_accept):
+        record["panels_score"] = float("inf")
+        record["why"] = f"the faces' fit ended {alt.status} at robust chi2/n {alt_chi2:.3g}"
+        return sol, chi2r, settings, record
+    record["panels_score"] = fit_score(alt, sigma)
+    if record["panels_score"] < record["walk_score"]:
+        record["chosen"] = "panels"
+        return alt, alt_chi2, alt_settings, record
+    return sol, chi2r, settings, record
 
 
 def _weak_fraction(sol: Solution, arc: Arc) -> float:

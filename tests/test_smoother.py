@@ -725,3 +725,25 @@ def test_a_fit_with_invalid_numbers_is_the_worst_not_one_that_passes_every_limit
     assert sm.robust_chi2(np.array([0.5, np.nan, 1.0]), 1.0) == float("inf")
     assert sm.robust_chi2(np.array([0.5, np.inf]), 1.0) == float("inf")
     assert sm.robust_chi2(np.array([1.0, -1.0, 100.0]), 1.0) == pytest.approx((1 + 1 + 25) / 3)
+
+
+def test_effective_parameters_count_the_free_unknowns_and_less_under_a_prior(short_case):
+    """tr(H) of the readings: every free unknown once when no prior holds any (the 6 attitude and rate
+    degrees of freedom of the first node, k, three offsets, three dipole components), fewer with the field
+    error's Gauss-Markov prior on its knots; and Akaike's score is the robust chi-square plus twice that."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    counts = []
+    for fe in (0.0, 30.0):
+        settings = SmootherSettings(robust="l2", dipole="constant", bias="constant", sigma_torque_Nm=0.0,
+                                    panels="off", field_error_nT=fe, field_error_knot_s=60.0)
+        layout = _layout(arc, truth, settings)
+        model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+        sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+        assert sol.success
+        counts.append((sm.effective_parameters(sol), 13 + 3 * model.n_field))
+        e = sol.e_raw[sol.layout.reading >= 0]
+        assert sm.fit_score(sol, 1.0) == pytest.approx(np.sum(np.minimum(e * e, 25.0)) + 2 * counts[-1][0])
+    assert counts[0][0] == pytest.approx(13.0, abs=1e-6)
+    assert 13.0 < counts[1][0] < counts[1][1] - 1.0          # the field-error knots count, but less than one each
