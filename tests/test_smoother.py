@@ -523,14 +523,14 @@ def test_panels_auto_follows_the_filter_banks_likelihood(tmp_path, line, dipole,
     assert settings.panels == ("on" if expected == "panels" else "off")
 
 
-def _global_convergence_draw(tmp_path, draw):
-    """Draw ``draw`` of cases/sweeps/global-convergence.toml, written as the sweep writes it: (case, arc, truth)."""
+def _global_convergence_draw(tmp_path, draw, sweep="global-convergence"):
+    """Draw ``draw`` of cases/sweeps/<sweep>.toml, written as the sweep writes it: (case, arc, truth)."""
     from pathlib import Path
 
     from smoother.simulator import simulate, write_case
     from smoother.sweep import estimator_case, load_sweep, tasks
 
-    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "global-convergence.toml"
+    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / f"{sweep}.toml"
     task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == draw][0]
     sim = simulate(task.spec)
     sim.case = estimator_case(sim.case, task)
@@ -588,6 +588,24 @@ def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
     assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.5
+
+
+@pytest.mark.slow
+def test_when_the_filter_bank_picks_the_walk_the_smoothers_fits_decide(tmp_path):
+    """Draw 5 of cases/sweeps/varied-6u12u.toml (12U, 1.8 deg/s, panel dipoles, 30 % dipole variation): the
+    filter bank's likelihood prefers the walk; the faces' continuation from the same seed scores lower
+    (robust chi-square + 2 effective parameters) and is the answer, more accurate (0.065 deg with the walk)."""
+    from smoother.pipeline import estimate
+
+    case, arc, truth = _global_convergence_draw(tmp_path, 5, sweep="varied-6u12u")
+    est = estimate(case, arc, "smoother")              # the BLAS on one thread, as the sweeps ran it
+    assert est.success, est.status
+    assert est.stats["panels_choice"]["chosen"] == "walk"
+    fc = est.stats["faces_check"]
+    assert fc["chosen"] == "panels" and fc["panels_score"] < fc["walk_score"] and est.stats["panels"] == "on"
+    assert est.stats["attempts"][-1]["candidate"] == "faces"
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.06
 
 
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
