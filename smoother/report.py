@@ -545,10 +545,12 @@ def _fig_cost(ctx: _Context) -> None:
                 continue
             L = np.array([_float(g.get("length_s")) or np.nan for g in stages])
             c2 = np.array([_float(g.get("chi2")) or np.nan for g in stages])
-            ls = "-" if j == len(attempts) - 1 else "--"
+            answer = a.get("answer", j == len(attempts) - 1)        # records before 2026-12-17: the last
+            ls = "-" if answer else "--"
             mk = "os^Dv<>"[j % 7]
             ax2.loglog(L, c2, mk + ls, color=_color(r.method), lw=1.3, ms=7 - j % 3, mfc="none" if j else None,
-                       label=f"{r.method}: attempt {a.get('candidate', '?')} ({a.get('status', '')})")
+                       label=f"{r.method}: attempt {a.get('candidate', '?')} ({a.get('status', '')})"
+                             + (", the answer" if answer and len(attempts) > 1 else ""))
             for x, y, g in zip(L, c2, stages):
                 if np.isfinite(x) and np.isfinite(y):
                     fr = g.get("filter_rescue") or {}
@@ -582,7 +584,8 @@ def _fig_cost(ctx: _Context) -> None:
     _save(ctx, fig, "fig_cost", "Cost history",
           "Left: the seed's differential-evolution best cost per generation (the published 'change of the "
           "function value'). Right: the batch smoother's χ² per reading after each continuation stage "
-          "(the arc grows stage by stage), one line per attempt (seed candidate); all but the last are dashed. "
+          "(the arc grows stage by stage), one line per attempt (a seed candidate, or 'faces': the arc solved "
+          "again with the face dipoles); the answer's is solid, the others dashed. "
           "Filters have no such history.")
 
 

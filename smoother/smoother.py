@@ -1673,6 +1673,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                                  f"robust chi2/n {chi2r:.4g} against {best[1]:.4g}"))
             best = (sol, chi2r, rank, stages)
             best_from = (start, cand.covered_s)
+            best_attempt = len(attempts) - 1
         if second is not None:
             break                # the second opinion is in, whatever it says
         if not whole:
@@ -1722,12 +1723,14 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         sol, chi2r, settings, faces = _faces_check(sol, chi2r, best_from, arc, inertia, settings, sigma, dipole,
                                                    progress, attempts)
         if faces["chosen"] == "panels":
+            best_attempt = len(attempts) - 1
             white_fits = []           # the walk's fits: another model's, not other answers of this one
             events.append(f"process model by the smoother's fits: panels (robust chi2 + 2 effective parameters "
                           f"{faces['panels_score']:.1f} against the walk's {faces['walk_score']:.1f})")
         else:
             events.append(f"process model by the smoother's fits: walk (score {faces['walk_score']:.1f} against "
                           f"the panels' {faces['panels_score']:.1f}; " + faces.get("why", "") + ")")
+    attempts[best_attempt]["answer"] = True
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
         "n_readings": int(np.sum(sol.layout.reading >= 0)),

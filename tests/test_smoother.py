@@ -360,6 +360,7 @@ def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
     stages = est.stats["attempts"][-1]["stages"]
     assert stages[-1].get("model") == "rigid", stages
     assert "rigid_status" not in est.stats["model_choice"]
+    assert [a.get("answer", False) for a in est.stats["attempts"]].count(True) == 1     # the report's solid line
 
 
 def test_two_white_fits_far_apart_are_reported_as_an_ambiguous_answer():
