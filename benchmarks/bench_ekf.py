@@ -419,4 +419,9 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from threadpoolctl import threadpool_limits
+
+    from smoother.pipeline import BLAS_THREADS
+
+    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):     # as `smoother.pipeline.estimate` runs
+        main()
