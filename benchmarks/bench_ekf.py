@@ -419,9 +419,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    from threadpoolctl import threadpool_limits
+    from smoother.pipeline import blas_limited
 
-    from smoother.pipeline import BLAS_THREADS
-
-    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):     # as `smoother.pipeline.estimate` runs
+    with blas_limited():              # as `smoother.pipeline.estimate` runs the methods
         main()

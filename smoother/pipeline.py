@@ -73,6 +73,13 @@ def _progress_printer(stream=sys.stderr):
 BLAS_THREADS = 1
 
 
+def blas_limited():
+    """A context in which the BLAS libraries run on `BLAS_THREADS` threads (restored on leaving it)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
+
+
 def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, resume: bool = False):
     """Run one method on an arc; returns its `Estimate`, with its observability in ``stats``.
 
@@ -85,11 +92,9 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
     Runs with the BLAS libraries on one thread (`BLAS_THREADS`): the answer
     then does not depend on the machine's core count, and it is faster.
     """
-    from threadpoolctl import threadpool_limits
-
     from .observability import assess
 
-    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+    with blas_limited():
         est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
     if len(est.t_s):
         obs = assess(est, arc)

@@ -1780,8 +1780,8 @@ def effective_parameters(sol: Solution) -> float:
 
 def fit_score(sol: Solution, sigma: float) -> float:
     """Akaike's criterion of a fit with its effective parameters: robust chi-square + 2 tr(H), lower is better."""
-    e = sol.e_raw[sol.layout.reading >= 0] / sigma
-    return float(np.sum(np.minimum(e * e, 25.0)) + 2.0 * effective_parameters(sol))
+    e = sol.e_raw[sol.layout.reading >= 0]
+    return float(robust_chi2(e, sigma) * e.size + 2.0 * effective_parameters(sol))
 
 
 def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inertia: dyn.Inertia,
@@ -1906,7 +1906,7 @@ def filter_track(prev: Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, 
         x0[L.nominal(L.mdot)] = (prev.m_knots[-1] - prev.m_knots[-2]) / (tk[-1] - tk[-2])
     if part.t_s[0] > t_e + 1e-9:                                # a gap after the node: carry the state over
         x0[:7] = nodes_from_track(Track(np.array([t_e]), x0[None, :7], m[None], c[None]),
-                                     part.t_s[:1], arc, inertia, settings.max_step_s)[0]
+                                  part.t_s[:1], arc, inertia, settings.max_step_s)[0]
     hist = ekf.filter_forward(part, inertia, fm, k, x0, 0.5 * (P0 + P0.T), sigma, ekf.step_grid(part, es.max_step_s),
                               covariances=False)
     xf = hist.x_filt
