@@ -12,7 +12,7 @@ $(BIN)/smoother: pyproject.toml
 
 .PHONY: report test slow bench
 report: $(BIN)/smoother   ## set up, reconstruct the flare case with every method, write the report
-	$(BIN)/smoother report $(CASE) --out reports/avion-2024-02-22-flare
+	$(BIN)/smoother report $(CASE) --out reports/avion-2024-02-22-flare --rerun
 
 test: $(BIN)/smoother     ## set up and run the default test suite (slow studies excluded)
 	$(BIN)/python -m pytest -q

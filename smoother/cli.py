@@ -118,7 +118,7 @@ def cmd_report(args) -> int:
     if _lazy("smoother.sweep_report", "is_sweep_path")(args.case):
         result = _lazy("smoother.sweep_report", "make_sweep_report")(args.case, args.out)
     else:
-        result = _lazy("smoother.report", "make_report")(_case_file(args.case), args.out)
+        result = _lazy("smoother.report", "make_report")(_case_file(args.case), args.out, rerun=args.rerun)
     if result is not None:
         print(f"wrote {result}")
     return 0
@@ -208,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("case", metavar="CASE", help="the case file (or its folder), a sweep file or a sweep's output "
                    "folder")
     s.add_argument("--out", metavar="DIR", default=None, help="output folder of the report")
+    s.add_argument("--rerun", action="store_true", help="run every method again instead of reading the results "
+                   "already in the output folder (a case's report only)")
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sweep", help="run a grid or Monte Carlo sweep")

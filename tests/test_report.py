@@ -166,3 +166,22 @@ def test_make_report_survives_no_results(tmp_path, fake_case, monkeypatch):
     comp = json.loads((tmp_path / "empty" / "comparison.json").read_text())
     assert "RuntimeError: solver exploded" in comp["methods"]["smoother"]["error"]
     assert "solver exploded" in html.read_text()
+
+
+def test_report_rerun_runs_every_method_again(fake_case, monkeypatch):
+    """`smoother report CASE --rerun` (the README's main command) re-runs the methods whose results exist."""
+    from smoother import cli, pipeline
+
+    case_file, out, _ = fake_case
+    calls = []
+
+    def fake_run(case_path, method, out_dir, resume=False, quiet=False):
+        calls.append(method)
+        raise SolverError(f"{case_path}: {method} did not produce a trusted result: diverged", status="diverged")
+
+    monkeypatch.setattr(pipeline, "run_case", fake_run)
+    assert cli.main(["report", str(case_file), "--out", str(out), "--rerun"]) == 0
+    assert calls == ["smoother", "ekf", "ekf-rts"]
+    calls.clear()
+    assert cli.main(["report", str(case_file), "--out", str(out)]) == 0
+    assert calls == ["ekf-rts"]                   # without it only the missing result is made
