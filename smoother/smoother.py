@@ -816,6 +816,15 @@ class Solution:
     linear: dict = field(default_factory=dict, repr=False)         # `linearisation`, once computed
     slot_cov: tuple | None = field(default=None, repr=False)       # `slot_covariances` of `root`, once computed
 
+    @property
+    def readings_residuals(self) -> np.ndarray:
+        """The raw residuals of the slots that hold a reading, in layout order."""
+        return self.e_raw[self.layout.reading >= 0]
+
+    def chi2_robust(self, sigma: float) -> float:
+        """`robust_chi2` of the readings' residuals."""
+        return robust_chi2(self.readings_residuals, sigma)
+
 
 def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings: SmootherSettings,
                 sigma: float, k_ref: float, prior: Prior) -> np.ndarray:
@@ -1426,7 +1435,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         st = stage_settings if last else dataclasses.replace(stage_settings, max_iter=min(
             settings.stage_max_iter, settings.max_iter))
         sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
-        chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+        chi2r = sol.chi2_robust(sigma)
         limit = max(settings.chi2_accept, STAGE_CHI2)
         fallback = None
         n_read = int(np.sum(sol.layout.reading >= 0))
@@ -1443,7 +1452,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             st = base if last else dataclasses.replace(base, max_iter=min(settings.stage_max_iter,
                                                                           settings.max_iter))
             sol = solve(sub, inertia, st, model, init, sigma, prior=prior, layout=layout)
-            chi2r = robust_chi2(sol.e_raw[sol.layout.reading >= 0], sigma)
+            chi2r = sol.chi2_robust(sigma)
             rigid_stage = False
         rescue = None
         if not sol.success and not last and not rigid_stage and prev is not None and prev.success:
@@ -1457,7 +1466,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
                 sol_f = solve(sub, inertia, st, model, initial_from(prev, layout, model, arc, inertia,
                                                                     settings.max_step_s, track=track),
                               sigma, prior=prior, layout=layout)
-                chi2_f = robust_chi2(sol_f.e_raw[sol_f.layout.reading >= 0], sigma)
+                chi2_f = sol_f.chi2_robust(sigma)
                 rescue = {"propagated_status": sol.status, "propagated_chi2_robust": chi2r,
                           "propagated_iterations": sol.iterations, "propagated_solve_s": sol.solve_s,
                           "filter_status": sol_f.status, "filter_chi2_robust": chi2_f, "kept": False}
@@ -1654,7 +1663,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                                    dipole, progress=progress, resolve=chooser)
         settings = chooser(settings) if chooser.record is not None else settings
         has = sol.layout.reading >= 0
-        chi2r = robust_chi2(sol.e_raw[has], sigma)
+        chi2r = sol.chi2_robust(sigma)
         whole = not stages[-1].get("abandoned", False)
         attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
                          "status": sol.status, "stages": stages, "whole_arc": whole})
@@ -1780,8 +1789,7 @@ def effective_parameters(sol: Solution) -> float:
 
 def fit_score(sol: Solution, sigma: float) -> float:
     """Akaike's criterion of a fit with its effective parameters: robust chi-square + 2 tr(H), lower is better."""
-    e = sol.e_raw[sol.layout.reading >= 0]
-    return float(robust_chi2(e, sigma) * e.size + 2.0 * effective_parameters(sol))
+    return float(sol.chi2_robust(sigma) * sol.readings_residuals.size + 2.0 * effective_parameters(sol))
 
 
 def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inertia: dyn.Inertia,
@@ -1796,8 +1804,7 @@ def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inerti
     alt_settings = dataclasses.replace(settings, panels="on")
     alt, stages = continuation(arc, inertia, alt_settings, start, float(arc.t_s[0]), covered_s, sigma, dipole,
                                progress=progress)
-    has = alt.layout.reading >= 0
-    alt_chi2 = robust_chi2(alt.e_raw[has], sigma)
+    alt_chi2 = alt.chi2_robust(sigma)
     whole = not stages[-1].get("abandoned", False)
     attempts.append({"candidate": "faces", "seed_rms": float("nan"), "chi2": alt.chi2, "chi2_robust": alt_chi2,
                      "status": alt.status, "stages": stages, "whole_arc": whole})
@@ -2034,7 +2041,7 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     # only needs to be seen not to fit
     rs_short = dataclasses.replace(rs, max_iter=min(30, rs.max_iter))
     rigid = solve(arc, inertia, rs_short, model, init, sigma, layout=sol.layout)
-    r_chi2 = robust_chi2(rigid.e_raw[rigid.layout.reading >= 0], sigma)
+    r_chi2 = rigid.chi2_robust(sigma)
     out.update(rigid_chi2_robust=r_chi2, rigid_status=rigid.status, rigid_iterations=rigid.iterations,
                rigid_solve_s=rigid.solve_s)
     if rigid.success and r_chi2 <= limit:

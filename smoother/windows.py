@@ -274,7 +274,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     found.solution.problem.strip()
     sm.release_problems()
     sol = sm.solve(sub, inertia, settings, model, init, sigma, layout=layout, warm=True)
-    chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
+    chi2r = sol.chi2_robust(sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
     info = {"seed_s": found.stats["seed"]["wall_s"], "seed_attempts": len(found.stats["attempts"]),
             "seed_events": found.stats["events"], "max_step_s": settings.max_step_s}
@@ -342,7 +342,7 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
                             warm=True), stages
 
         def troubles(sol):
-            chi2r = sm.robust_chi2(sol.e_raw[layout.reading >= 0], sigma)
+            chi2r = sol.chi2_robust(sigma)
             a2, dof = _arrival_chi2(sol, prior)
             trouble = []
             if not sol.success:

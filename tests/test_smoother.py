@@ -456,7 +456,7 @@ def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
         model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
         sol = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
                        layout=layout)
-        chi2r = sm.robust_chi2(sol.e_raw[sol.layout.reading >= 0], 1.0)
+        chi2r = sol.chi2_robust(1.0)
         _, _, choice = sm._rigid_check(sol, chi2r, arc, inertia, settings, 1.0)
         chosen[name] = choice["chosen"]
         assert choice["flexible_chi2_robust"] < choice["rigid_chi2_robust"] + 1e-9
