@@ -7,7 +7,9 @@ shooting intervals apart so that every window starts on a node of the one
 before.  Per segment:
 
 1. the first window is found with no initial guess (`smoother.find_solution`:
-   DE seed, continuation, acceptance), then re-solved on the window grid;
+   DE seed, continuation, acceptance), then re-solved on the window grid; with
+   ``panels = "auto"`` one process model is chosen for every window on the first
+   window's readings (`_process_model`);
 2. each next window is warm-started from the last (`smoother.initial_from`;
    its new span from the filter run on from the last window's end,
    `smoother.filter_track`, or in stages when that start fails) and carries the
@@ -57,7 +59,7 @@ from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings, WindowSettings
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -254,16 +256,18 @@ def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool,
 
 
 def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, progress,
-                  seed_result=None) -> tuple:
+                  seed_result=None, found=None) -> tuple:
     """A window with no usable predecessor: DE seed and continuation, then re-solved on the window grid.
 
     The re-solve starts from the continuation's answer on the same readings, so it is a warm solve
     (`smoother.solve(..., warm=True)`: lifted residuals, the objective-change stop): 3 iterations
     instead of ~10 on the 24-h case's first window, 39 -> 34 s, the same answer to 1e-6 deg.
+    ``found``: this window's `smoother.find_solution`, when already run (`_process_model`).
     """
     # the windows keep one model (the case's) so that arrival costs and seams compare like with like
-    found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
-                             sigma, progress=progress, seed_result=seed_result)
+    if found is None:
+        found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
+                                 sigma, progress=progress, seed_result=seed_result)
     settings = sm.with_step_for(settings, found.solution.x_nodes)
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
@@ -299,11 +303,12 @@ def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float
 
 
 def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float | None, inertia, settings,
-                 seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None
-                 ) -> tuple[sm.Solution, WindowResult]:
+                 seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None,
+                 found=None) -> tuple[sm.Solution, WindowResult]:
     """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch.
 
-    ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it).
+    ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
+    ``found``: its `smoother.find_solution`, if already run.
     """
     t0 = time.perf_counter()
     sub = arc.slice(w.start_s, w.stop_s)
@@ -312,7 +317,7 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
     dipole = sm.choose_model(settings, w.stop_s - w.start_s)
     if prev is None:
         sol, chi2r, accepted, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress,
-                                                   seed_result=seed_result)
+                                                   seed_result=seed_result, found=found)
         record.update(start="DE seed", **info)
     else:
         prior, _ = sm.arrival_prior(prev, w.start_s)
@@ -475,6 +480,34 @@ def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> Parameter
                            constant=False)
 
 
+def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float):
+    """Resolve ``panels = "auto"`` for every window on the first window's readings.
+
+    One process model for every window (arrival costs and seams compare like with like).  The filter
+    bank's likelihood proposes (`smoother.choose_panels`); when it proposes the walk, the first window is
+    solved with ``panels = "auto"``, whose faces check lets the smoother's own fits decide, as on a
+    single arc (`smoother.find_solution`; the bank chose wrongly on 2 of 10 one-hour arcs of the
+    varied-6u12u sweep), and that solve is the first window's fresh start.  Deterministic, so a
+    resumed run would choose the same; it reads the choice from the first window's checkpoint instead.
+    Returns the resolved settings, the choice's record, the first window's DE search and its
+    `smoother.Found` (None when the bank chose the faces).
+    """
+    from .seed import search
+
+    first_seed = search(first, inertia, seed_settings)
+    resolved, record = sm.choose_panels(first, inertia, settings, first_seed)
+    found = None
+    if record["chosen"] == "walk":
+        found = sm.find_solution(first, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
+                                 sigma, seed_result=first_seed)
+        faces = found.stats.get("faces_check")
+        if faces is not None:
+            record = dict(record, faces_check=faces)
+            if faces["chosen"] == "panels":
+                resolved = dataclasses.replace(settings, panels="on")
+    return resolved, record, first_seed, found
+
+
 def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings,
                    ws: WindowSettings, progress=None, checkpoint_dir: str | Path | None = None,
                    resume: bool = False) -> Estimate:
@@ -485,16 +518,6 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)
-    panels_choice = first_seed = None
-    if settings.panels == "auto" and windows:
-        # one process model for every window (arrival costs and seams compare like with like), chosen on
-        # the first window's readings; deterministic, so a resumed run chooses the same; the first window's
-        # fresh start reuses the DE search
-        from .seed import search
-
-        first = arc.slice(windows[0].start_s, windows[0].stop_s)
-        first_seed = search(first, inertia, seed_settings)
-        settings, panels_choice = sm.choose_panels(first, inertia, settings, first_seed)
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
     done: list[WindowResult] = []
     if folder is not None:
@@ -504,6 +527,15 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         else:
             for old in folder.glob("window-*.npz"):
                 old.unlink()
+    panels_choice = first_seed = first_found = None
+    auto = settings.panels == "auto" and bool(windows)
+    if auto and done and "process_model" in done[0].record:
+        # chosen by the run that wrote the checkpoints (the same inputs, so the same choice)
+        settings = dataclasses.replace(settings, panels=done[0].record["process_model"]["panels"])
+        panels_choice = done[0].record["process_model"]["choice"]
+    elif auto:
+        settings, panels_choice, first_seed, first_found = _process_model(
+            arc.slice(windows[0].start_s, windows[0].stop_s), inertia, settings, seed_settings, sigma)
     bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
@@ -562,7 +594,11 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         pred = prev_sol if (not w.first and last is not None and last.accepted) else None
         prev_chi2 = last.record["chi2_robust"] if pred is not None else None
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
-                              extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None)
+                              extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
+                              found=first_found if w is windows[0] else None)
+        if auto and w is windows[0]:
+            r.record["process_model"] = {"panels": settings.panels, "choice": panels_choice}
+        first_found = None
         if w.first and w.segment > 0:
             r.record["events"].insert(0, {"t_s": w.start_s, "kind": "new segment",
                                           "detail": f"telemetry gap longer than {ws.max_gap_s:g} s before "

@@ -9,6 +9,7 @@ window differs from the batch solution by less than its own 1-sigma.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -302,7 +303,7 @@ def test_the_environment_reaches_past_the_last_reading_to_the_next_shooting_node
     assert np.all(np.isfinite(b)) and np.all(np.isfinite(r))
 
 
-def test_a_windowed_run_chooses_its_process_model_once_and_keeps_it(arc_20min, tmp_path):
+def test_a_windowed_run_chooses_its_process_model_once_and_keeps_it(arc_20min, tmp_path, monkeypatch):
     """``panels = "auto"`` in a windowed run: one choice on the first window, recorded, and every window fits it."""
     case, arc, truth = arc_20min
     settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, panels="auto")
@@ -320,3 +321,44 @@ def test_a_windowed_run_chooses_its_process_model_once_and_keeps_it(arc_20min, t
         with np.load(path) as z:
             normals.add(len(json.loads(bytes(z["meta"]).decode())["model"]["normals"]))
     assert normals == {6 if choice["chosen"] == "panels" else 0}
+    # a resumed run takes the choice from the first window's checkpoint instead of making it again
+    assert est.stats["windows"][0]["process_model"] == {"panels": est.stats["panels"], "choice": choice}
+    sorted((tmp_path / "ck").glob("window-*.npz"))[-1].unlink()
+
+    def not_again(*args, **kwargs):
+        raise AssertionError("the process model was chosen again on resume")
+
+    monkeypatch.setattr(wn, "_process_model", not_again)
+    again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
+    assert again.stats["resumed_windows"] == 2 and again.stats["panels_choice"] == choice
+    np.testing.assert_array_equal(again.q, est.q)
+
+
+@pytest.mark.parametrize("faces", [None, "walk", "panels"])
+def test_a_windowed_run_lets_the_smoothers_fits_check_the_banks_walk(monkeypatch, faces):
+    """When the filter bank proposes the walk, the first window's own faces check decides, and its solve is reused."""
+    calls = []
+    found = sm.Found(solution=None, chi2_robust=1.0, accepted=True,
+                     stats={"faces_check": None if faces is None else {"chosen": faces, "walk_score": 2.0,
+                                                                        "panels_score": 1.0}})
+
+    def fake_find(arc, inertia, settings, seed_settings, sigma, progress=None, seed_result=None):
+        calls.append((settings.panels, settings.rigid_check, seed_result))
+        return found
+
+    monkeypatch.setattr(sm, "choose_panels", lambda arc, inertia, s, sd: (
+        dataclasses.replace(s, panels="off"), {"chosen": "walk", "log_likelihood": {"walk": 1.0, "panels": 0.0}}))
+    monkeypatch.setattr(sm, "find_solution", fake_find)
+    monkeypatch.setattr("smoother.seed.search", lambda arc, inertia, s: "the search")
+    settings, record, first_seed, first_found = wn._process_model("first", None, SmootherSettings(panels="auto"),
+                                                                  SeedSettings(), 1.0)
+    assert calls == [("auto", False, "the search")] and first_seed == "the search" and first_found is found
+    assert settings.panels == ("on" if faces == "panels" else "off")
+    assert record["chosen"] == "walk" and record.get("faces_check") == found.stats["faces_check"]
+    # the bank's faces are not checked: no solve
+    calls.clear()
+    monkeypatch.setattr(sm, "choose_panels", lambda arc, inertia, s, sd: (
+        dataclasses.replace(s, panels="on"), {"chosen": "panels", "log_likelihood": {"walk": 0.0, "panels": 1.0}}))
+    settings, record, _, first_found = wn._process_model("first", None, SmootherSettings(panels="auto"),
+                                                         SeedSettings(), 1.0)
+    assert calls == [] and first_found is None and settings.panels == "on"
