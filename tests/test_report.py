@@ -109,11 +109,10 @@ k = {K}
     return folder / "case.toml", out, err_f
 
 
-def test_make_report_from_files(fake_case, monkeypatch):
+def _failing_runs(monkeypatch) -> list:
+    """Make every method run fail as a diverged solve; returns the list of methods run, in order."""
     from smoother import pipeline
-    from smoother.report import make_report
 
-    case_file, out, err_f = fake_case
     calls = []
 
     def fake_run(case_path, method, out_dir, resume=False, quiet=False):
@@ -121,6 +120,14 @@ def test_make_report_from_files(fake_case, monkeypatch):
         raise SolverError(f"{case_path}: {method} did not produce a trusted result: diverged", status="diverged")
 
     monkeypatch.setattr(pipeline, "run_case", fake_run)
+    return calls
+
+
+def test_make_report_from_files(fake_case, monkeypatch):
+    from smoother.report import make_report
+
+    case_file, out, err_f = fake_case
+    calls = _failing_runs(monkeypatch)
     html = make_report(case_file, out)
     assert calls == ["ekf-rts"]          # only the missing method is run
     assert html == out / "report.html"
@@ -170,16 +177,10 @@ def test_make_report_survives_no_results(tmp_path, fake_case, monkeypatch):
 
 def test_report_rerun_runs_every_method_again(fake_case, monkeypatch):
     """`smoother report CASE --rerun` (the README's main command) re-runs the methods whose results exist."""
-    from smoother import cli, pipeline
+    from smoother import cli
 
     case_file, out, _ = fake_case
-    calls = []
-
-    def fake_run(case_path, method, out_dir, resume=False, quiet=False):
-        calls.append(method)
-        raise SolverError(f"{case_path}: {method} did not produce a trusted result: diverged", status="diverged")
-
-    monkeypatch.setattr(pipeline, "run_case", fake_run)
+    calls = _failing_runs(monkeypatch)
     assert cli.main(["report", str(case_file), "--out", str(out), "--rerun"]) == 0
     assert calls == ["smoother", "ekf", "ekf-rts"]
     calls.clear()
