@@ -1799,11 +1799,15 @@ def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inerti
     Better by `fit_score` (Akaike's criterion with the effective parameters), among fits that converged
     over the whole arc within ``chi2_accept``.  The faces' continuation is recorded as one more attempt.
     Returns the kept solution, its robust chi2/n, the settings it was made with and the record.
+    The faces' continuation hands over from the rigid model at ``rigid_stage_s`` (``rigid_check`` off), so
+    the alternative is a fit of the faces model, not a rigid fit that stayed white: the walk's rough dipole
+    and a rigid fit are not the only choices (a flare-case variant whose only defect is the dipole's 50 %
+    variation: walk 0.477 deg, the rigid fit the faces' continuation ended with 0.241, the faces model 0.183).
     """
     start, covered_s = best_from
     alt_settings = dataclasses.replace(settings, panels="on")
-    alt, stages = continuation(arc, inertia, alt_settings, start, float(arc.t_s[0]), covered_s, sigma, dipole,
-                               progress=progress)
+    alt, stages = continuation(arc, inertia, dataclasses.replace(alt_settings, rigid_check=False), start,
+                               float(arc.t_s[0]), covered_s, sigma, dipole, progress=progress)
     alt_chi2 = alt.chi2_robust(sigma)
     whole = not stages[-1].get("abandoned", False)
     attempts.append({"candidate": "faces", "seed_rms": float("nan"), "chi2": alt.chi2, "chi2_robust": alt_chi2,
