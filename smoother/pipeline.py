@@ -174,6 +174,8 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
 
         write_pointing_csv(out / "pointing.csv", pointing(case, est))
     if not quiet:
-        print(f"smoother: wrote {out} ({est.status}, residual RMS {est.residual_rms:.3g}, "
+        rms_in, n_out = est.residual_inliers()
+        wild = f"; {rms_in:.3g} without the {n_out} beyond 5 sigma" if n_out else ""
+        print(f"smoother: wrote {out} ({est.status}, residual RMS {est.residual_rms:.3g}{wild}, "
               f"{est.stats['total_wall_s']:.1f} s)", file=sys.stderr)
     return est

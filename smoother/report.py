@@ -350,6 +350,8 @@ def _analyse(ctx: _Context, r: MethodResult) -> None:
         "bias_nT": p.get("bias_nT"), "sigma_bias_nT": p.get("sigma_bias_nT"),
         "dipole_Am2": p.get("dipole_Am2"), "sigma_dipole_Am2": p.get("sigma_dipole_Am2"),
         "residual_rms": _float(p.get("residual_rms")), "residual_rms_nT": _float(p.get("residual_rms_nT")),
+        "residual_rms_inliers": _float(p.get("residual_rms_inliers")),
+        "n_residual_outliers": p.get("n_residual_outliers"),
         "sigma_meas": _float(p.get("sigma_meas")),
         "wall_s": _float(stats.get("total_wall_s", stats.get("wall_s"))),
         "events": list(stats.get("events") or []),
@@ -1039,7 +1041,9 @@ def _html(ctx: _Context, comp: dict) -> str:
                  f"{_fmt(s.get('k'), 5)} ± {_fmt(s.get('sigma_k'), 2)}",
                  _vec(s.get("bias_nT"), s.get("sigma_bias_nT"), 5),
                  _vec(s.get("dipole_Am2"), s.get("sigma_dipole_Am2"), 3),
-                 f"{_fmt(s.get('residual_rms'))} / {_fmt(s.get('residual_rms_nT'))}"]
+                 f"{_fmt(s.get('residual_rms'))} / {_fmt(s.get('residual_rms_nT'))}"
+                 + (f"<br><small>{_fmt(s.get('residual_rms_inliers'))} without the {s['n_residual_outliers']} "
+                    f"beyond 5σ</small>" if s.get("n_residual_outliers") else "")]
         if ctx.truth is not None:
             conv = s.get("convergence_s", None)
             conv_txt = "–" if "convergence_s" not in s else ("never" if conv is None else f"{conv:.0f} s")

@@ -10,6 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: a residual beyond this many reading sigmas counts as an outlier in `Estimate.residual_inliers`
+OUTLIER_SIGMAS = 5.0
+
 
 @dataclass(frozen=True)
 class ParameterSeries:
@@ -87,3 +90,13 @@ class Estimate:
     def residual_rms(self) -> float:
         """RMS of the reading residuals, sensor units."""
         return float(np.sqrt(np.mean(self.residual ** 2)))
+
+    def residual_inliers(self, clip: float = OUTLIER_SIGMAS) -> tuple[float, int]:
+        """RMS of the residuals within ``clip`` reading sigmas (sensor units), and how many lie beyond.
+
+        The plain RMS is the outliers' on telemetry with a few wild readings (the shipped 24-h case:
+        4.57 counts at a 1.04-count sigma, from 0.2 % of the readings at ~200 sigma).
+        """
+        r = np.abs(np.asarray(self.residual, dtype=float))
+        keep = r <= clip * self.sigma_meas
+        return (float(np.sqrt(np.mean(r[keep] ** 2))) if np.any(keep) else float("nan")), int(np.sum(~keep))

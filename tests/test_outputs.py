@@ -89,7 +89,7 @@ def test_params_json_keys_order_and_values(tmp_path):
     data = json.loads(p.read_text())
     assert list(data) == ["method", "epoch0_utc", "k", "sigma_k", "bias_nT", "sigma_bias_nT", "dipole_Am2",
                           "sigma_dipole_Am2", "residual_rms", "residual_rms_nT", "sigma_meas", "n_readings",
-                          "status", "success", "stats", "case"]
+                          "status", "success", "stats", "residual_rms_inliers", "n_residual_outliers", "case"]
     assert data["k"] == 0.0431 and data["sigma_k"] == 2e-5
     assert data["bias_nT"] == [120.0, -35.0, 8.0] and data["sigma_bias_nT"] == [1.5, 1.5, 1.5]
     assert data["dipole_Am2"] == [1e-3, -2e-3, 5e-4]
@@ -100,6 +100,16 @@ def test_params_json_keys_order_and_values(tmp_path):
                              "chi2_per_reading": 1.02, "history": [3.0, 2.0], "bad": None}
     assert "NaN" not in p.read_text()
     assert p.read_text() == write_params_json(tmp_path / "again.json", est, {"case": "demo"}).read_text()
+
+
+def test_params_json_gives_the_residual_rms_without_the_wild_readings():
+    est = make_estimate()
+    clean = est.residual.copy()
+    est.residual[[3, 7]] = [300.0, -80.0]            # two readings far beyond 5 sigma
+    data = params_dict(est)
+    assert data["residual_rms"] > 10.0 * data["residual_rms_inliers"]
+    assert data["n_residual_outliers"] == 2
+    assert data["residual_rms_inliers"] == pytest.approx(np.sqrt(np.mean(np.delete(clean, [3, 7]) ** 2)))
 
 
 def test_params_json_time_series(tmp_path):
