@@ -17,7 +17,9 @@ Layout::
     name, telemetry                        required
     [orbit]       tle (2 strings, required), tle_note (optional provenance)
     [spacecraft]  inertia_kg_m2 (required: 3 principal moments or a 3x3 tensor),
-                  detector_axis_body (optional 3-vector, normalised here)
+                  detector_axis_body (optional 3-vector, normalised here),
+                  panel_normals_body (optional: the outward normals of the faces whose solar-cell
+                  currents make a dipole, for [smoother] and [ekf] alike unless either sets its own)
     [measurement] sigma (optional, > 0, sensor units)
     [arc]         start, stop (optional UTC: ISO strings or TOML datetimes)
     [detector]    counts (optional path of a detector count-rate file)
@@ -352,7 +354,7 @@ def settings_from_table(cls, table: dict | None, path, text: str | None = None, 
 _TOP_KEYS = ("name", "telemetry", "orbit", "spacecraft", "measurement", "arc", "detector", "truth")
 _SUB_KEYS = {
     "orbit": ("tle", "tle_note"),
-    "spacecraft": ("inertia_kg_m2", "detector_axis_body"),
+    "spacecraft": ("inertia_kg_m2", "detector_axis_body", "panel_normals_body"),
     "measurement": ("sigma",),
     "arc": ("start", "stop"),
     "detector": ("counts",),
@@ -587,7 +589,23 @@ def load_case(path: str | Path, check_tle: bool = True) -> Case:
         raise CaseError(path, f"'truth' must be a table [truth], got {_type_name(truth)}",
                         find_key_line(text, None, "truth"))
 
-    settings = {tname: settings_from_table(cls, raw.get(tname), path, text, tname) for tname, cls in TABLES.items()}
+    tables = {tname: raw.get(tname) for tname in TABLES}
+    if "panel_normals_body" in craft:
+        # a property of the spacecraft: one list for the smoother's panels model and the filter's
+        line = find_key_line(text, "spacecraft", "panel_normals_body")
+        normals = settings_from_table(TABLES["smoother"], {"panel_normals_body": craft["panel_normals_body"]},
+                                      path, text, "spacecraft").panel_normals_body
+        try:
+            from .dynamics import unit_normals
+
+            unit_normals(normals)
+        except ValueError as exc:
+            raise CaseError(path, f"'panel_normals_body' in [spacecraft]: {exc}", line) from None
+        for tname in ("smoother", "ekf"):
+            own = tables[tname]
+            if own is None or (isinstance(own, dict) and "panel_normals_body" not in own):
+                tables[tname] = {**(own or {}), "panel_normals_body": [list(n) for n in normals]}
+    settings = {tname: settings_from_table(cls, tables[tname], path, text, tname) for tname, cls in TABLES.items()}
     return Case(path=path, name=name, telemetry_path=telemetry, tle_line1=tle[0], tle_line2=tle[1],
                 inertia_kg_m2=inertia, detector_axis_body=axis, sigma=sigma, arc_start=start, arc_stop=stop,
                 counts_path=counts, settings=settings, truth=truth, raw=raw, tle=parsed_tle, tle_note=note,

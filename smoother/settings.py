@@ -55,7 +55,8 @@ class SmootherSettings:
                      "model", choices=("off", "on", "auto"))
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
-        "outward normals of the faces whose solar-cell currents make a dipole (panels = on), body axes")
+        "outward normals of the faces whose solar-cell currents make a dipole (panels = on), body axes; "
+        "default: [spacecraft] panel_normals_body when the case gives it, else the six faces")
     sigma_panel_Am2: float = _f(0.01, "prior 1-sigma of each component of each face's dipole at normal incidence, "
                                 "A m^2 (same meaning and default as [ekf])", minimum=0.0, exclusive_minimum=True)
     panels_sigma_dipole_Am2: float = _f(3e-5, "dipole random-walk density when panels = on (the faces carry the "
@@ -142,7 +143,8 @@ class EkfSettings:
                              exclusive_minimum=True)
     panel_normals_body: tuple[tuple[float, float, float], ...] = _f(
         ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
-        "outward normals of the faces whose solar-cell currents make a dipole (panels model), body axes")
+        "outward normals of the faces whose solar-cell currents make a dipole (panels model), body axes; "
+        "default: [spacecraft] panel_normals_body when the case gives it, else the six faces")
     sigma_panel_Am2: float = _f(0.01, "prior 1-sigma of each component of each face's dipole at normal incidence, "
                                 "A m^2", minimum=0.0)
     sigma_panel_walk_Am2: float = _f(1e-6, "random-walk density of the face dipoles, A m^2 / sqrt(s)", minimum=0.0)

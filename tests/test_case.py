@@ -353,3 +353,27 @@ def test_unit_of_key():
     assert unit_of_key("sigma_dipole_Am2") == "A m^2"
     assert unit_of_key("sigma_bias_nT") == "nT"
     assert unit_of_key("robust") is None
+
+
+def test_the_spacecrafts_panel_normals_serve_both_estimators_unless_one_sets_its_own(tmp_path):
+    text = CASE + 'panel_normals_body = [[0.0, 0.0, 2.0], [0.0, 0.0, -1.0]]\n\n[ekf]\npanel_normals_body = [[1.0, 0.0, 0.0]]\n'
+    case = load_case(make_case(tmp_path, text))
+    assert case.settings["smoother"].panel_normals_body == ((0.0, 0.0, 2.0), (0.0, 0.0, -1.0))
+    assert case.settings["ekf"].panel_normals_body == ((1.0, 0.0, 0.0),)
+    # without them each table keeps its default
+    plain = load_case(make_case(tmp_path, CASE))
+    assert plain.settings["smoother"].panel_normals_body == plain.settings["ekf"].panel_normals_body
+    assert len(plain.settings["smoother"].panel_normals_body) == 6
+
+
+@pytest.mark.parametrize("value, expected", [
+    ("[[0.0, 0.0, 0.0]]", "non-zero panel normals"),
+    ("[[1.0, 0.0]]", "panel_normals_body"),
+    ('"z"', "panel_normals_body"),
+])
+def test_bad_panel_normals_in_spacecraft_name_the_line(tmp_path, value, expected):
+    text = CASE + f"panel_normals_body = {value}\n"
+    p = make_case(tmp_path, text)
+    err = case_error(p, (CaseError, SettingsError))
+    assert expected in str(err) and err.line == line_of(text, "panel_normals_body"), str(err)
+    assert "[spacecraft]" in str(err)
