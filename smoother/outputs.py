@@ -201,9 +201,9 @@ def params_dict(est: Estimate, extra: dict | None = None) -> dict:
         "success": bool(est.success),
         "stats": est.stats,
     }
-    if len(np.atleast_1d(est.residual)) and np.isfinite(est.sigma_meas) and est.sigma_meas > 0:
-        # optional keys (interface.md: added, never changed): the RMS without the wild readings
-        out["residual_rms_inliers"], out["n_residual_outliers"] = est.residual_inliers()
+    inliers = est.residual_inliers()
+    if inliers is not None:       # optional keys (interface.md: added, never changed): the RMS without wild readings
+        out["residual_rms_inliers"], out["n_residual_outliers"] = inliers
     if est.field_error_gcrf_nT is not None:       # optional keys (interface.md: added, never changed)
         out["field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "value")
         out["sigma_field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "sigma")

@@ -174,8 +174,11 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
 
         write_pointing_csv(out / "pointing.csv", pointing(case, est))
     if not quiet:
-        rms_in, n_out = est.residual_inliers()
-        wild = f"; {rms_in:.3g} without the {n_out} beyond 5 sigma" if n_out else ""
+        from .results import OUTLIER_SIGMAS
+
+        inliers = est.residual_inliers()
+        wild = (f"; {inliers[0]:.3g} without the {inliers[1]} beyond {OUTLIER_SIGMAS:g} sigma"
+                if inliers and inliers[1] else "")
         print(f"smoother: wrote {out} ({est.status}, residual RMS {est.residual_rms:.3g}{wild}, "
               f"{est.stats['total_wall_s']:.1f} s)", file=sys.stderr)
     return est

@@ -38,6 +38,7 @@ import numpy as np
 
 from .outputs import dumps_json, to_jsonable
 from .fileio import atomic_write
+from .results import OUTLIER_SIGMAS
 
 __all__ = ["make_report", "METHOD_COLORS", "MethodResult", "CONVERGED_DEG", "DEFAULT_METHODS"]
 
@@ -1043,7 +1044,7 @@ def _html(ctx: _Context, comp: dict) -> str:
                  _vec(s.get("dipole_Am2"), s.get("sigma_dipole_Am2"), 3),
                  f"{_fmt(s.get('residual_rms'))} / {_fmt(s.get('residual_rms_nT'))}"
                  + (f"<br><small>{_fmt(s.get('residual_rms_inliers'))} without the {s['n_residual_outliers']} "
-                    f"beyond 5σ</small>" if s.get("n_residual_outliers") else "")]
+                    f"beyond {OUTLIER_SIGMAS:g}σ</small>" if s.get("n_residual_outliers") else "")]
         if ctx.truth is not None:
             conv = s.get("convergence_s", None)
             conv_txt = "–" if "convergence_s" not in s else ("never" if conv is None else f"{conv:.0f} s")

@@ -91,12 +91,15 @@ class Estimate:
         """RMS of the reading residuals, sensor units."""
         return float(np.sqrt(np.mean(self.residual ** 2)))
 
-    def residual_inliers(self, clip: float = OUTLIER_SIGMAS) -> tuple[float, int]:
+    def residual_inliers(self, clip: float = OUTLIER_SIGMAS) -> tuple[float, int] | None:
         """RMS of the residuals within ``clip`` reading sigmas (sensor units), and how many lie beyond.
 
         The plain RMS is the outliers' on telemetry with a few wild readings (the shipped 24-h case:
-        4.57 counts at a 1.04-count sigma, from 0.2 % of the readings at ~200 sigma).
+        4.57 counts at a 1.04-count sigma, from 0.2 % of the readings at ~200 sigma).  None when
+        there are no residuals or no positive, finite reading sigma to clip at.
         """
+        if not len(np.atleast_1d(self.residual)) or not (np.isfinite(self.sigma_meas) and self.sigma_meas > 0):
+            return None
         r = np.abs(np.asarray(self.residual, dtype=float))
         keep = r <= clip * self.sigma_meas
         return (float(np.sqrt(np.mean(r[keep] ** 2))) if np.any(keep) else float("nan")), int(np.sum(~keep))
