@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -191,11 +192,25 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     assert a["counts.csv"].startswith(b"time_utc,counts\n")
 
 
-def test_shipped_short_case_regenerates_bit_for_bit(tmp_path):
+def _numbers_and_text(path: Path) -> tuple[list[str], np.ndarray]:
+    """A file's text with every number taken out, and the numbers."""
+    number = re.compile(r"(?<![\w.:-])-?\d+\.\d+(?:[eE][-+]?\d+)?|(?<![\w.:-])-?\d+[eE][-+]?\d+")
+    text = path.read_text()
+    return number.split(text), np.array([float(x) for x in number.findall(text)])
+
+
+def test_shipped_short_case_regenerates(tmp_path):
+    # The readings (whole counts) regenerate bit for bit; the truth and the realised statistics to the
+    # rounding of the numpy/scipy release installed (numpy 2.4.6 moved the last digit of a few truth values
+    # against the release the case was made with: 1.5e-14 at most)
     folder = CASES / "avion-2023-09-30"
     simulate_spec(folder / "spec.toml", tmp_path)
-    for name in ("case.toml", "telemetry.csv", "truth.csv"):
-        assert (tmp_path / name).read_bytes() == (folder / name).read_bytes(), name
+    assert (tmp_path / "telemetry.csv").read_bytes() == (folder / "telemetry.csv").read_bytes()
+    for name in ("case.toml", "truth.csv"):
+        text_new, numbers_new = _numbers_and_text(tmp_path / name)
+        text_old, numbers_old = _numbers_and_text(folder / name)
+        assert text_new == text_old, name
+        np.testing.assert_allclose(numbers_new, numbers_old, rtol=1e-11, atol=1e-13, err_msg=name)
 
 
 def test_shipped_short_case_carries_the_published_truth():
