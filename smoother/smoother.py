@@ -1628,7 +1628,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
     events, attempts = [], []
     chooser = PanelsChoice(arc, inertia, sd, events)
-    white_fits: list = []        # (attempt, node quaternions, robust chi2/n) of every whole-arc fit that was white
+    white_fits: list = []        # (where from, node quaternions, robust chi2/n) of every whole-arc fit that was white
     best = None
     tried = 0
     second = None                # the attempt whose accepted fit asked for a second opinion
@@ -1669,7 +1669,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                          "status": sol.status, "stages": stages, "whole_arc": whole})
         white = chi2r <= white_limit(int(np.sum(has)))
         if whole and white:
-            white_fits.append((attempt, sol.x_nodes[:, :4].copy(), chi2r))
+            white_fits.append((f"seed candidate {attempt}", sol.x_nodes[:, :4].copy(), chi2r))
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort;
         # among converged fits one of the rigid model that is white noise comes first (the simpler model that
         # explains the readings, as in `_rigid_check`), then the lowest chi-square
@@ -1739,6 +1739,12 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         else:
             events.append(f"process model by the smoother's fits: walk (score {faces['walk_score']:.1f} against "
                           f"the panels' {faces['panels_score']:.1f}; " + faces.get("why", "") + ")")
+    if accepted and arc.duration_s >= LONG_ARC_S and settings.second_opinions:
+        frac = _weak_fraction(sol, arc)
+        if frac > WEAK_FRACTION:
+            sol, chi2r, best_attempt = _turned_opinions(sol, chi2r, best_attempt, best_from[1], frac, arc, inertia,
+                                                        settings, sigma, dipole, progress, attempts, white_fits,
+                                                        events)
     attempts[best_attempt]["answer"] = True
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
@@ -1755,7 +1761,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     if ambiguity is not None:
         stats["ambiguity"] = ambiguity
         stats.setdefault("warnings", []).append(
-            f"the readings do not single out this attitude: the fit from seed candidate {ambiguity['candidate']} "
+            f"the readings do not single out this attitude: the fit from {ambiguity['candidate']} "
             f"was white noise as well (robust chi2/n {ambiguity['chi2_robust']:.4g} against "
             f"{chi2r:.4g}) and lies {ambiguity['rms_deg']:.3g} deg RMS from it (max {ambiguity['max_deg']:.3g}); "
             f"the sigma describes only the neighbourhood of the answer")
@@ -1825,6 +1831,70 @@ def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inerti
     return sol, chi2r, settings, record
 
 
+#: Turns (deg) about the body-frame field at the first node of the starts that give a weakly determined answer
+#: its second opinions (`_turned_opinions`).
+TURNED_STARTS_DEG = (90.0, 180.0, 270.0)
+
+
+def turned_start(sol: Solution, arc: Arc, angle_deg: float) -> "Initial":
+    """The answer's state at its first node turned by ``angle_deg`` about the body-frame field there.
+
+    ``q' = q(α b̂) ⊗ q`` with ``b̂`` the body-frame field direction: the body-frame field at that instant, the
+    body rate, dipole, scale and offsets are the answer's, so the first readings fit as before; only the
+    rotation about the field, which the readings see only through the dynamics, differs.
+    """
+    x0 = np.asarray(sol.x_nodes[0], dtype=float).copy()
+    b_gcrf, _ = arc.env_at(np.array([float(sol.layout.node_t_s[0])]))
+    b_body = att.rotate(x0[None, :4] / np.linalg.norm(x0[:4]), b_gcrf)[0]
+    turn = att.from_rotvec(np.radians(angle_deg) * b_body / np.linalg.norm(b_body))
+    x0[:4] = att.multiply(turn, x0[:4] / np.linalg.norm(x0[:4]))
+    return Initial(x_nodes=x0[None], k=float(sol.k), c_knots=np.atleast_2d(sol.c_knots)[:1].copy(),
+                   m_knots=np.atleast_2d(sol.m_knots)[:1].copy() if sol.model.dipole != "none"
+                   else np.zeros((1, 3)))
+
+
+def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: float, frac: float, arc: Arc,
+                     inertia: dyn.Inertia, settings: SmootherSettings, sigma: float, dipole: str, progress,
+                     attempts: list, white_fits: list, events: list) -> tuple[Solution, float, int]:
+    """Second opinions of a weakly determined answer from its own start turned about the field.
+
+    The starts that another DE candidate gives often fall into the answer's basin (the varied-missions
+    sweep's draw 12, a 3U at 0.21 deg/s: every candidate was ~74 deg off the truth at t0, the answer 62.8 deg
+    RMS off, warned weakly determined only).  Turned by `TURNED_STARTS_DEG` about the body-frame field at the
+    first node, where the readings cannot tell the starts apart, and solved by the same continuation with the
+    answer's settings: on draw 12 the 90-deg start fitted better (robust chi2/n 0.9610 against 0.9626), 2.8 deg
+    from the truth with an honest sigma (NEES 1.7); the 180-deg start came back to the answer.  A turned fit
+    replaces the answer when it ranks better (whole arc, converged, lower robust chi-square); every white one
+    joins ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the ambiguity.  By the
+    robust chi-square alone, not the seed candidates' preference for a rigid fit that is white noise: on draw
+    20 (6U, 0.57 deg/s) a turned start ended rigid and white 1.90 deg off with a 0.29-deg sigma (NEES 55), the
+    faces model's answer is 0.957 deg off with an honest 1.9-deg sigma.  Returns the answer, its robust chi2/n
+    and the index of its attempt.
+    """
+    events.append(f"the answer is weakly determined ({100 * frac:.0f} % of the readings above {WEAK_SIGMA_DEG:g} "
+                  f"deg about their weakest axis): second opinions from its start turned "
+                  f"{'/'.join(f'{a:g}' for a in TURNED_STARTS_DEG)} deg about the field")
+    n = int(np.sum(sol.layout.reading >= 0))
+    if chi2r <= white_limit(n):
+        white_fits.append(("the answer's own start", sol.x_nodes[:, :4].copy(), chi2r))
+    for angle in TURNED_STARTS_DEG:
+        start = turned_start(sol, arc, angle)
+        alt, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), covered_s, sigma, dipole,
+                                   progress=progress)
+        alt_chi2 = alt.chi2_robust(sigma)
+        whole = not stages[-1].get("abandoned", False)
+        label = f"the start turned {angle:g} deg about the field"
+        attempts.append({"candidate": f"turned {angle:g}", "seed_rms": float("nan"), "chi2": alt.chi2,
+                         "chi2_robust": alt_chi2, "status": alt.status, "stages": stages, "whole_arc": whole})
+        if whole and alt_chi2 <= white_limit(n) and alt.x_nodes.shape == sol.x_nodes.shape:
+            white_fits.append((label, alt.x_nodes[:, :4].copy(), alt_chi2))
+        if whole and alt.success and alt_chi2 <= settings.chi2_accept and alt_chi2 < chi2r:
+            events.append(f"the fit from {label} replaces the answer: robust chi2/n {alt_chi2:.4g} against "
+                          f"{chi2r:.4g}")
+            sol, chi2r, best_attempt = alt, alt_chi2, len(attempts) - 1
+    return sol, chi2r, best_attempt
+
+
 def _weak_fraction(sol: Solution, arc: Arc) -> float:
     """The fraction of the readings whose attitude 1-sigma about the weakest axis exceeds `WEAK_SIGMA_DEG`.
 
@@ -1843,7 +1913,8 @@ AMBIGUOUS_RMS_DEG = 5.0
 def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
     """The white fit farthest from the answer when it differs by more than `AMBIGUOUS_RMS_DEG` RMS, else None.
 
-    ``white_fits``: (attempt, node quaternions (M+1, 4), robust chi2/n) of every start whose whole-arc fit
+    ``white_fits``: (where the start came from, node quaternions (M+1, 4), robust chi2/n) of every start whose
+    whole-arc fit
     passed for white noise, converged or not (the answer is one of them); ``q_answer`` its node quaternions.
     A start rejected only because IPOPT hit its iteration limit can still fit the readings as well as the
     answer far from it: the varied-missions sweep's 3U at 0.23 deg/s (draw 3) was accepted 41 deg RMS off
@@ -1857,7 +1928,7 @@ def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
                                              q_answer / np.linalg.norm(q_answer, axis=1, keepdims=True)))
         rms = float(np.sqrt(np.mean(ang ** 2)))
         if rms > AMBIGUOUS_RMS_DEG and (far is None or rms > far["rms_deg"]):
-            far = {"candidate": int(attempt), "rms_deg": rms, "max_deg": float(ang.max()),
+            far = {"candidate": attempt, "rms_deg": rms, "max_deg": float(ang.max()),
                    "chi2_robust": float(chi2r)}
     return far
 

@@ -609,6 +609,24 @@ def test_when_the_filter_bank_picks_the_walk_the_smoothers_fits_decide(tmp_path)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.06
 
 
+@pytest.mark.slow
+def test_a_weakly_determined_answer_gets_second_opinions_turned_about_the_field(tmp_path):
+    """Draw 12 of cases/sweeps/varied-missions.toml (3U at 0.21 deg/s): every seed candidate led 63 deg RMS off
+    the truth, warned weakly determined only; the start turned 90 deg about the body-frame field fits better
+    (robust chi2/n 0.9610 against 0.9626), 2.8 deg from the truth, and the status says ambiguous."""
+    from smoother.pipeline import estimate
+
+    case, arc, truth = _global_convergence_draw(tmp_path, 12, sweep="varied-missions")
+    est = estimate(case, arc, "smoother")              # the BLAS on one thread, as the sweeps ran it
+    assert est.success, est.status
+    turned = [a for a in est.stats["attempts"] if str(a["candidate"]).startswith("turned")]
+    assert len(turned) == len(sm.TURNED_STARTS_DEG)
+    assert any(a.get("answer") for a in turned)
+    assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 5.0
+
+
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
     """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on
     numpy, renormalised each step."""
@@ -766,3 +784,27 @@ def test_effective_parameters_count_the_free_unknowns_and_less_under_a_prior(sho
         assert sm.fit_score(sol, 1.0) == pytest.approx(np.sum(np.minimum(e * e, 25.0)) + 2 * counts[-1][0])
     assert counts[0][0] == pytest.approx(13.0, abs=1e-6)
     assert 13.0 < counts[1][0] < counts[1][1] - 1.0          # the field-error knots count, but less than one each
+
+
+def test_a_turned_start_keeps_the_body_field_and_turns_about_it(short_case):
+    """`turned_start`: the answer's first-node state turned by 90/180/270 deg about the body-frame field has
+    the same body-frame field there (the first readings cannot tell them apart), differs from it by that
+    angle, and keeps the rate, scale, offsets and dipole of the first knots."""
+    from types import SimpleNamespace
+
+    case, arc, truth = short_case
+    x0 = np.concatenate([truth.q[0], truth.omega_body_rad_s[0]])
+    c = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    m = np.array([[0.01, -0.02, 0.03], [0.0, 0.0, 0.0]])
+    answer = SimpleNamespace(x_nodes=np.vstack([x0, x0]), layout=SimpleNamespace(node_t_s=arc.t_s[:2]), k=0.043,
+                             c_knots=c, m_knots=m, model=SimpleNamespace(dipole="linear"))
+    b_gcrf = arc.env_at(arc.t_s[:1])[0]
+    b_body = att.rotate(truth.q[:1], b_gcrf)
+    for angle in sm.TURNED_STARTS_DEG:
+        start = sm.turned_start(answer, arc, angle)
+        assert start.x_nodes.shape == (1, 7)
+        assert np.allclose(att.rotate(start.x_nodes[:, :4], b_gcrf), b_body, rtol=0, atol=1e-9 * np.abs(b_body).max())
+        turned = np.degrees(att.error_angle_rad(start.x_nodes[0, :4], truth.q[0]))
+        assert turned == pytest.approx(min(angle, 360.0 - angle), abs=1e-9)
+        assert np.array_equal(start.x_nodes[0, 4:], x0[4:]) and start.k == 0.043
+        assert np.array_equal(start.c_knots, c[:1]) and np.array_equal(start.m_knots, m[:1])
