@@ -1864,17 +1864,20 @@ def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: 
     first node, where the readings cannot tell the starts apart, and solved by the same continuation with the
     answer's settings: on draw 12 the 90-deg start fitted better (robust chi2/n 0.9610 against 0.9626), 2.8 deg
     from the truth with an honest sigma (NEES 1.7); the 180-deg start came back to the answer.  A turned fit
-    replaces the answer when it ranks better (whole arc, converged, lower robust chi-square); every white one
-    joins ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the ambiguity.  By the
-    robust chi-square alone, not the seed candidates' preference for a rigid fit that is white noise: on draw
-    20 (6U, 0.57 deg/s) a turned start ended rigid and white 1.90 deg off with a 0.29-deg sigma (NEES 55), the
-    faces model's answer is 0.957 deg off with an honest 1.9-deg sigma.  Returns the answer, its robust chi2/n
-    and the index of its attempt.
+    replaces the answer when it is of the same model (rigid or not, `is_rigid`), converged over the whole arc
+    and fits better (lower robust chi-square), and the turns that follow start from it; every white one
+    joins ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the ambiguity.  Like
+    with like: on draw 20 (6U, 0.57 deg/s) a turned start ended rigid and white 1.90 deg off with a 0.29-deg
+    sigma (NEES 55), where the faces model's answer is 0.957 deg off with an honest 1.9-deg sigma; on draw 37
+    of the global-convergence sweep (0.26 deg/s) the answer is the rigid fit at the truth (robust chi2/n 0.942)
+    and a flexible fit 75 deg off fits lower (0.920).  Returns the answer, its robust chi2/n and the index of
+    its attempt.
     """
     events.append(f"the answer is weakly determined ({100 * frac:.0f} % of the readings above {WEAK_SIGMA_DEG:g} "
                   f"deg about their weakest axis): second opinions from its start turned "
                   f"{'/'.join(f'{a:g}' for a in TURNED_STARTS_DEG)} deg about the field")
     n = int(np.sum(sol.layout.reading >= 0))
+    t1 = float(arc.t_s[-1])
     if chi2r <= white_limit(n):
         white_fits.append(("the answer's own start", sol.x_nodes[:, :4].copy(), chi2r))
     for angle in TURNED_STARTS_DEG:
@@ -1888,7 +1891,8 @@ def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: 
                          "chi2_robust": alt_chi2, "status": alt.status, "stages": stages, "whole_arc": whole})
         if whole and alt_chi2 <= white_limit(n) and alt.x_nodes.shape == sol.x_nodes.shape:
             white_fits.append((label, alt.x_nodes[:, :4].copy(), alt_chi2))
-        if whole and alt.success and alt_chi2 <= settings.chi2_accept and alt_chi2 < chi2r:
+        if whole and alt.success and alt_chi2 <= settings.chi2_accept and alt_chi2 < chi2r and \
+                is_rigid(alt, settings, t1) == is_rigid(sol, settings, t1):
             events.append(f"the fit from {label} replaces the answer: robust chi2/n {alt_chi2:.4g} against "
                           f"{chi2r:.4g}")
             sol, chi2r, best_attempt = alt, alt_chi2, len(attempts) - 1
@@ -2086,6 +2090,14 @@ def white_limit(n: int) -> float:
     return 1.0 + 4.0 * np.sqrt(2.0 / max(n, 1))
 
 
+def is_rigid(sol: Solution, settings: SmootherSettings, t1_s: float) -> bool:
+    """Whether a solution over an arc ending at ``t1_s`` is of the rigid model (`rigid_settings`): no process
+    torque, one bias, no more dipole knots than the rigid spacing gives."""
+    n_rigid = len(knot_times(float(sol.layout.node_t_s[0]), t1_s, rigid_settings(settings).dipole_knot_s))
+    return not (sol.model.torque or len(sol.model.bias_knots_s) > 1
+                or (sol.model.dipole == "linear" and len(sol.model.dipole_knots_s) > n_rigid))
+
+
 def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
                  sigma: float) -> tuple[Solution, float, dict]:
     """Refit with the rigid model from ``sol``; keep it when its residuals are white noise.
@@ -2101,9 +2113,7 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
     rs = rigid_settings(settings)
     t0, t1 = float(sol.layout.node_t_s[0]), float(arc.t_s[-1])
-    flexible = sol.model.torque or len(sol.model.bias_knots_s) > 1 or \
-        (sol.model.dipole == "linear" and len(sol.model.dipole_knots_s) > len(knot_times(t0, t1, rs.dipole_knot_s)))
-    if not flexible:         # already the rigid model (a continuation that stayed white to the end)
+    if is_rigid(sol, settings, t1):     # already the rigid model (a continuation that stayed white to the end)
         out["chosen"] = "rigid"
         out["rigid_chi2_robust"] = chi2r
         return sol, chi2r, out

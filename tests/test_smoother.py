@@ -584,7 +584,8 @@ def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
     case, arc, truth = _global_convergence_draw(tmp_path, 37)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
-    assert len(est.stats["attempts"]) == 2
+    seeds = [a for a in est.stats["attempts"] if not str(a["candidate"]).startswith("turned")]
+    assert len(seeds) == 2
     assert any("second opinion" in e for e in est.stats["events"])
     assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
