@@ -577,17 +577,22 @@ def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter():
 
 @pytest.mark.slow
 def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
-    """Global-convergence draw 37 (|ω| 0.26 deg/s, 1 h, model-consistent): the first start converges 75 deg
-    off with the random walks at robust chi2/n 0.92, weakly determined about the field; the second start
-    (asked for because of that) fits the rigid model to white noise at the truth, and is the answer, flagged
-    ambiguous (the other white fit far away)."""
+    """Global-convergence draw 37 (|ω| 0.26 deg/s, 1 h, model-consistent): the first start's fit is weakly
+    determined about the field, so a second start is asked for, and the arc ends at the truth.  The path
+    follows the rounding of the numpy release (an ill-conditioned slow rotator): in the venv of 2026-12-16 the first
+    start converged 75 deg off with the random walks at robust chi2/n 0.92 and the second fitted the rigid
+    model to white noise at the truth, flagged ambiguous; with numpy 2.4.6 the first start is in the truth's
+    basin (0.31 deg, the faces model), the second abandoned, no turned start white.  Either way: the second
+    opinion, then within 0.5 deg, and an ambiguity flag only with a white fit far away."""
     case, arc, truth = _global_convergence_draw(tmp_path, 37)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
-    seeds = [a for a in est.stats["attempts"] if not str(a["candidate"]).startswith("turned")]
+    seeds = [a for a in est.stats["attempts"] if isinstance(a["candidate"], int)]
     assert len(seeds) == 2
     assert any("second opinion" in e for e in est.stats["events"])
-    assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
+    assert ("ambiguous" in est.status) == ("ambiguity" in est.stats)
+    if "ambiguity" in est.stats:
+        assert est.stats["ambiguity"]["rms_deg"] > 30
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.5
 
