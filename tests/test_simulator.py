@@ -224,13 +224,34 @@ def test_shipped_short_case_carries_the_published_truth():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["avion-2024-02-22-flare", "avion-24h"])
-def test_shipped_long_cases_regenerate_bit_for_bit(tmp_path, name):
+@pytest.mark.parametrize("name, compared_s", [("avion-2024-02-22-flare", 3600.0), ("avion-24h", 3600.0)])
+def test_shipped_long_cases_regenerate(tmp_path, name, compared_s):
+    """The shipped long cases from their specs, as far as floating-point rounding lets them be compared.
+
+    The motion under the dipole torque is chaotic: a last-bit difference (another numpy/scipy release:
+    numpy 2.4.6 against the releases the files were made with) grows tenfold every ~2000 s, 3.5e-7 in the
+    quaternion after 1 h, O(1) after 4-5 h of the 24-h case.  So: bit for bit within one environment
+    (`test_same_seed_same_bytes_other_seed_other_bytes`), and here the truth within 1e-5 and the readings
+    within one count (at most 0.2 % of them) over the first ``compared_s``, the times and axes exactly.
+    """
     folder = CASES / name
     simulate_spec(folder / "spec.toml", tmp_path)
-    for p in folder.iterdir():
-        if p.name != "spec.toml":
-            assert (tmp_path / p.name).read_bytes() == p.read_bytes(), p.name
+    new, old = read_truth(tmp_path / "truth.csv"), read_truth(folder / "truth.csv")
+    keep = old.t_s <= compared_s
+    assert np.array_equal(new.t_s, old.t_s)
+    for what in ("q", "omega_body_rad_s", "bias_nT", "dipole_Am2"):
+        scale = np.abs(getattr(old, what)[keep]).max()
+        np.testing.assert_allclose(getattr(new, what)[keep], getattr(old, what)[keep], rtol=0,
+                                   atol=1e-5 * max(scale, 1e-12), err_msg=what)
+    rows_new = [line.split(",") for line in (tmp_path / "telemetry.csv").read_text().splitlines()]
+    rows_old = [line.split(",") for line in (folder / "telemetry.csv").read_text().splitlines()]
+    assert len(rows_new) == len(rows_old) and rows_new[0] == rows_old[0]
+    assert [r[:2] for r in rows_new] == [r[:2] for r in rows_old]
+    n = 1 + int(np.sum(keep))
+    diff = np.array([float(a[2]) - float(b[2]) for a, b in zip(rows_new[1:n], rows_old[1:n])])
+    assert np.abs(diff).max() <= 1.0 and np.mean(diff != 0) <= 0.002
+    if (folder / "counts.csv").exists():
+        assert (tmp_path / "counts.csv").exists()
 
 
 # --------------------------------------------------------------------------- spec validation
