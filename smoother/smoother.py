@@ -1918,8 +1918,8 @@ def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
     """The white fit farthest from the answer when it differs by more than `AMBIGUOUS_RMS_DEG` RMS, else None.
 
     ``white_fits``: (where the start came from, node quaternions (M+1, 4), robust chi2/n) of every start whose
-    whole-arc fit
-    passed for white noise, converged or not (the answer is one of them); ``q_answer`` its node quaternions.
+    whole-arc fit passed for white noise, converged or not (the answer is one of them); ``q_answer`` its node
+    quaternions.
     A start rejected only because IPOPT hit its iteration limit can still fit the readings as well as the
     answer far from it: the varied-missions sweep's 3U at 0.23 deg/s (draw 3) was accepted 41 deg RMS off
     the truth with a 1.3-deg sigma after such a start (robust chi2/n 1.021 against 1.018).  Costs no solve.

@@ -232,7 +232,8 @@ def test_shipped_long_cases_regenerate(tmp_path, name, compared_s):
     numpy 2.4.6 against the releases the files were made with) grows tenfold every ~2000 s, 3.5e-7 in the
     quaternion after 1 h, O(1) after 4-5 h of the 24-h case.  So: bit for bit within one environment
     (`test_same_seed_same_bytes_other_seed_other_bytes`), and here the truth within 1e-5 and the readings
-    within one count (at most 0.2 % of them) over the first ``compared_s``, the times and axes exactly.
+    within one count (at most 0.2 % of them) over the first ``compared_s``, the times and axes exactly,
+    the count-rate file bit for bit, and case.toml but for the statistics of the whole realised motion.
     """
     folder = CASES / name
     simulate_spec(folder / "spec.toml", tmp_path)
@@ -251,7 +252,35 @@ def test_shipped_long_cases_regenerate(tmp_path, name, compared_s):
     diff = np.array([float(a[2]) - float(b[2]) for a, b in zip(rows_new[1:n], rows_old[1:n])])
     assert np.abs(diff).max() <= 1.0 and np.mean(diff != 0) <= 0.002
     if (folder / "counts.csv").exists():
-        assert (tmp_path / "counts.csv").exists()
+        assert (tmp_path / "counts.csv").read_bytes() == (folder / "counts.csv").read_bytes()
+    _assert_same_case_toml(tmp_path / "case.toml", folder / "case.toml", skip=_REALISED_MOTION)
+
+
+#: case.toml's figures of the whole realised motion, which follow the chaotic trajectory past the first hour.
+_REALISED_MOTION = frozenset({"rate_deg_s_min_max", "quaternion_norm_error_max", "dipole_Am2_norm_min_mean_max",
+                              "nfev"})
+
+
+def _assert_same_case_toml(new: Path, old: Path, skip: frozenset) -> None:
+    """The same tables, keys and values (floats to 1e-9, relative) but for the keys ``skip``."""
+    import tomllib
+
+    def compare(a, b, where):
+        if isinstance(b, dict):
+            assert isinstance(a, dict) and set(a) == set(b), where
+            for key in b:
+                if key not in skip:
+                    compare(a[key], b[key], f"{where}.{key}")
+        elif isinstance(b, list):
+            assert isinstance(a, list) and len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b)):
+                compare(x, y, f"{where}[{i}]")
+        elif isinstance(b, float):
+            assert a == pytest.approx(b, rel=1e-9, abs=1e-12), where
+        else:
+            assert a == b, where
+
+    compare(tomllib.loads(new.read_text()), tomllib.loads(old.read_text()), old.name)
 
 
 # --------------------------------------------------------------------------- spec validation
