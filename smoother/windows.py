@@ -498,13 +498,17 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
     resolved, record = sm.choose_panels(first, inertia, settings, first_seed)
     found = None
     if record["chosen"] == "walk":
-        found = sm.find_solution(first, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
-                                 sigma, seed_result=first_seed)
+        # with the case's rigid_check, as on a single arc: a first window whose readings the rigid model fits
+        # to the noise holds nothing either process model must explain, and the faces check is skipped
+        found = sm.find_solution(first, inertia, settings, seed_settings, sigma, seed_result=first_seed)
         faces = found.stats.get("faces_check")
         if faces is not None:
             record = dict(record, faces_check=faces)
             if faces["chosen"] == "panels":
                 resolved = dataclasses.replace(settings, panels="on")
+        elif (found.stats.get("model_choice") or {}).get("chosen") == "rigid":
+            record = dict(record, faces_check={"chosen": "walk", "why": "the rigid model fits the first window "
+                                                                      "to the noise"})
     return resolved, record, first_seed, found
 
 

@@ -334,13 +334,15 @@ def test_a_windowed_run_chooses_its_process_model_once_and_keeps_it(arc_20min, t
     np.testing.assert_array_equal(again.q, est.q)
 
 
-@pytest.mark.parametrize("faces", [None, "walk", "panels"])
+@pytest.mark.parametrize("faces", [None, "walk", "panels", "rigid"])
 def test_a_windowed_run_lets_the_smoothers_fits_check_the_banks_walk(monkeypatch, faces):
-    """When the filter bank proposes the walk, the first window's own faces check decides, and its solve is reused."""
+    """When the filter bank proposes the walk, the first window's own faces check decides, and its solve is reused;
+    a first window the rigid model fits to the noise (no faces check, as on a single arc) keeps the walk."""
     calls = []
     found = sm.Found(solution=None, chi2_robust=1.0, accepted=True,
-                     stats={"faces_check": None if faces is None else {"chosen": faces, "walk_score": 2.0,
-                                                                        "panels_score": 1.0}})
+                     stats={"faces_check": None if faces in (None, "rigid") else
+                            {"chosen": faces, "walk_score": 2.0, "panels_score": 1.0},
+                            "model_choice": {"chosen": "rigid" if faces == "rigid" else "flexible"}})
 
     def fake_find(arc, inertia, settings, seed_settings, sigma, progress=None, seed_result=None):
         calls.append((settings.panels, settings.rigid_check, seed_result))
@@ -352,9 +354,14 @@ def test_a_windowed_run_lets_the_smoothers_fits_check_the_banks_walk(monkeypatch
     monkeypatch.setattr("smoother.seed.search", lambda arc, inertia, s: "the search")
     settings, record, first_seed, first_found = wn._process_model("first", None, SmootherSettings(panels="auto"),
                                                                   SeedSettings(), 1.0)
-    assert calls == [("auto", False, "the search")] and first_seed == "the search" and first_found is found
+    # the case's rigid_check (default on) reaches the first window's search, as on a single arc
+    assert calls == [("auto", True, "the search")] and first_seed == "the search" and first_found is found
     assert settings.panels == ("on" if faces == "panels" else "off")
-    assert record["chosen"] == "walk" and record.get("faces_check") == found.stats["faces_check"]
+    assert record["chosen"] == "walk"
+    if faces == "rigid":
+        assert record["faces_check"]["chosen"] == "walk" and "rigid" in record["faces_check"]["why"]
+    else:
+        assert record.get("faces_check") == found.stats["faces_check"]
     # the bank's faces are not checked: no solve
     calls.clear()
     monkeypatch.setattr(sm, "choose_panels", lambda arc, inertia, s, sd: (
