@@ -485,9 +485,10 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
 
     One process model for every window (arrival costs and seams compare like with like).  The filter
     bank's likelihood proposes (`smoother.choose_panels`); when it proposes the walk, the first window is
-    solved with ``panels = "auto"``, whose faces check lets the smoother's own fits decide, as on a
-    single arc (`smoother.find_solution`; the bank chose wrongly on 2 of 10 one-hour arcs of the
-    varied-6u12u sweep), and that solve is the first window's fresh start.  Deterministic, so a
+    solved with ``panels = "auto"`` and the case's ``rigid_check``, whose faces check lets the smoother's
+    own fits decide, as on a single arc (`smoother.find_solution`; the bank chose wrongly on 2 of 10
+    one-hour arcs of the varied-6u12u sweep; skipped, as there, when the rigid model fits the window to
+    the noise: the walk stays), and that solve is the first window's fresh start.  Deterministic, so a
     resumed run would choose the same; it reads the choice from the first window's checkpoint instead.
     Returns the resolved settings, the choice's record, the first window's DE search and its
     `smoother.Found` (None when the bank chose the faces).
