@@ -2162,11 +2162,82 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Es
     return est
 
 
+#: The field error's level is raised (`adapt_field_error`) when one EM step from the answer exceeds the case's
+#: level by this factor, and to at most `FIELD_LEVEL_MAX` times it.
+FIELD_LEVEL_TRIGGER = 1.2
+FIELD_LEVEL_MAX = 3.0
+
+
+def field_error_level(sol: Solution) -> float:
+    """One EM step of the field error's RMS magnitude from a solution, nT: sqrt of the mean over its knots of
+    |f̂|² + tr P_f (the posterior's second moment), P_f from the covariance at the solution."""
+    iF = sol.problem.index["F"]
+    R = covariance_root(sol)[iF] * FE_SCALE_NT                     # rows knot-major: (f0x, f0y, f0z, f1x, ...)
+    tr = np.sum(R * R, axis=1).reshape(-1, 3).sum(axis=1)
+    return float(np.sqrt(np.mean(np.sum(np.asarray(sol.f_knots) ** 2, axis=1) + tr)))
+
+
+def resolve_with_priors(sol: Solution, scale: dict, sigma: float) -> Solution:
+    """Solve ``sol``'s problem again from ``sol`` with some prior sigmas scaled (parameter name -> factor)."""
+    prob = sol.problem
+    p = np.array(sol.p_val, dtype=float)
+    for name, factor in scale.items():
+        p[_p_slice(prob, name)] *= factor
+    w0 = np.array(prob.expand_fn(sol.w_opt, p)).ravel()
+    lbx, ubx = -np.inf * np.ones(len(w0)), np.inf * np.ones(len(w0))
+    lbx[prob.index["k"]] = 1e-3
+    t0 = time.perf_counter()
+    out = prob.solver(x0=w0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
+    solve_s = time.perf_counter() - t0
+    k_ref = float(sol.k / sol.w_opt[prob.index["k"]][0])
+    return _unpack(prob, np.array(out["x"]).ravel()[:prob.n_w], p, sol.layout, sol.model, k_ref, sigma,
+                   prob.solver.stats(), solve_s)
+
+
+def adapt_field_error(found: Found, arc: Arc, settings: SmootherSettings, sigma: float) -> Found:
+    """Raise the field error's level to what the answer says it is, where the readings resolve it.
+
+    The case's level (``field_error_nT``) is the prior's RMS; where the spacecraft turns fast enough to tell a
+    field fixed in GCRF from body-fixed errors the posterior resolves it, and one EM step
+    (`field_error_level`) tells a larger one (a fast 12U under 52 nT: 41 nT from the 30-nT prior, and re-solved
+    at 52: 0.069 -> 0.060 deg RMS, NEES 6.2 -> 2.4); where it does not, the posterior stays at the prior (the
+    flare case 30.7 nT, slow arcs under 3-53 nT: 28-30) and nothing changes.  Raised only, by one step, to at
+    most `FIELD_LEVEL_MAX` times the case's level: where the model misses something else (a rigid answer
+    against a 46 % dipole variation) the field states absorb it and the step inflates the level (6 nT true,
+    38 stepped), which widens the sigma the way it should (NEES 18.5 -> 14.2) at a small cost (0.300 ->
+    0.308 deg).  docs/design/smoother.md has the measurements.
+    """
+    sol = found.solution
+    if not (found.accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field):
+        return found
+    level0 = settings.field_error_nT
+    step = field_error_level(sol)
+    record = {"level_nT": level0, "em_step_nT": step}
+    events = list(found.stats.get("events", []))
+    if step > FIELD_LEVEL_TRIGGER * level0:
+        level = min(step, FIELD_LEVEL_MAX * level0)
+        r = level / level0
+        alt = resolve_with_priors(sol, {"prior_f0": r, "prior_f": r}, sigma)
+        alt_chi2 = alt.chi2_robust(sigma)
+        record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations,
+                      chi2_robust=alt_chi2)
+        if alt.success and alt_chi2 <= settings.chi2_accept:
+            events.append(f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step from the "
+                          f"answer: {step:.3g} nT), re-solved: robust chi2/n {alt_chi2:.4g}")
+            stats = dict(found.stats, field_error_level=record, events=events, chi2_robust=alt_chi2,
+                         chi2_per_reading=alt.chi2)
+            return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
+        events.append(f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}")
+    return dataclasses.replace(found, stats=dict(found.stats, field_error_level=record, events=events))
+
+
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
-    """Reconstruct one arc with no initial guess (`find_solution`); ``success`` False when none was accepted."""
+    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_field_error`); ``success`` False when
+    none was accepted."""
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
+    found = adapt_field_error(found, arc, settings, sigma)
     est = finish(found, arc, sigma)
     est.stats["sigma_meas_source"] = source
     est.stats["wall_s"] = time.perf_counter() - t_all

@@ -814,3 +814,52 @@ def test_a_turned_start_keeps_the_body_field_and_turns_about_it(short_case):
         assert turned == pytest.approx(min(angle, 360.0 - angle), abs=1e-9)
         assert np.array_equal(start.x_nodes[0, 4:], x0[4:]) and start.k == 0.043
         assert np.array_equal(start.c_knots, c[:1]) and np.array_equal(start.m_knots, m[:1])
+
+
+def _field_solution(short_case, level=30.0):
+    case, arc, truth = short_case
+    sub = arc.slice(0.0, 240.0)
+    settings = SmootherSettings(dipole="constant", bias="constant", panels="off", field_error_nT=level,
+                                field_error_knot_s=60.0)
+    layout = _layout(sub, truth, settings)
+    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
+    sol = sm.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
+                   1.0, layout=layout)
+    assert sol.success and model.n_field
+    return sub, settings, sol
+
+
+def test_the_field_error_level_step_is_the_posteriors_second_moment(short_case):
+    """One EM step of the field error's RMS magnitude: sqrt(mean over knots of |f̂|² + tr P_f), P_f from the
+    dense covariance; on an arc without field error and a 30-nT prior it stays below the prior (the readings
+    shrink it a little where they resolve it), so nothing is raised."""
+    sub, settings, sol = _field_solution(short_case)
+    cov, iF = sm.covariance(sol), sol.problem.index["F"]
+    tr = np.diag(cov[iF, iF]).reshape(-1, 3).sum(axis=1) * sm.FE_SCALE_NT ** 2
+    expected = np.sqrt(np.mean(np.sum(sol.f_knots ** 2, axis=1) + tr))
+    assert sm.field_error_level(sol) == pytest.approx(expected, rel=1e-9)
+    assert 5.0 < sm.field_error_level(sol) <= 30.0 * 1.01
+    found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
+    out = sm.adapt_field_error(found, sub, settings, 1.0)
+    assert out.solution is sol and "raised_to_nT" not in out.stats["field_error_level"]
+
+
+def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short_case, monkeypatch):
+    """Re-solving with the priors unchanged returns the same answer; when the EM step says more than 1.2x the
+    level, the level is raised to it (at most 3x) and the arc re-solved, the field's sigma widening with it."""
+    sub, settings, sol = _field_solution(short_case)
+    same = sm.resolve_with_priors(sol, {"prior_f0": 1.0, "prior_f": 1.0}, 1.0)
+    assert same.success and np.allclose(same.w_opt, sol.w_opt, atol=1e-6)
+    for step, raised in ((50.0, 50.0), (400.0, 90.0)):
+        monkeypatch.setattr(sm, "field_error_level", lambda s, step=step: step if s is sol else 0.0)
+        found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
+        out = sm.adapt_field_error(found, sub, settings, 1.0)
+        rec = out.stats["field_error_level"]
+        assert rec["raised_to_nT"] == pytest.approx(raised) and out.solution is not sol
+        assert "field error's level raised from 30" in out.stats["events"][-1]
+        before = sm.to_estimate(sol, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
+        after = sm.to_estimate(out.solution, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
+        assert np.all(after > before)
+    # off: untouched
+    found = sm.Found(solution=sol, chi2_robust=1.0, accepted=True, stats={"events": []})
+    assert sm.adapt_field_error(found, sub, dataclasses.replace(settings, adapt_field_error=False), 1.0) is found
