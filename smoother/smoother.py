@@ -817,6 +817,11 @@ class Solution:
     slot_cov: tuple | None = field(default=None, repr=False)       # `slot_covariances` of `root`, once computed
 
     @property
+    def k_ref(self) -> float:
+        """The scale k is solved for in units of (`_unpack`): k over its scaled unknown."""
+        return float(self.k / self.w_opt[self.problem.index["k"]][0])
+
+    @property
     def readings_residuals(self) -> np.ndarray:
         """The raw residuals of the slots that hold a reading, in layout order."""
         return self.e_raw[self.layout.reading >= 0]
@@ -953,6 +958,12 @@ def solve(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, model: Mod
     prior = prior or Prior()
     p = _parameters(prob, arc, layout, model, settings, sigma, k_ref, prior)
     w0 = np.array(prob.expand_fn(_pack(prob, init, k_ref, model, layout.M), p)).ravel()
+    return _run_solver(prob, w0, p, layout, model, k_ref, sigma)
+
+
+def _run_solver(prob: _Problem, w0: np.ndarray, p: np.ndarray, layout: Layout, model: Model, k_ref: float,
+                sigma: float) -> Solution:
+    """IPOPT on ``prob`` from the solver's vector ``w0`` with parameters ``p`` (k bounded below), unpacked."""
     lbx = -np.inf * np.ones(len(w0))
     ubx = np.inf * np.ones(len(w0))
     lbx[prob.index["k"]] = 1e-3
@@ -2184,17 +2195,10 @@ def resolve_with_priors(sol: Solution, scale: dict, sigma: float) -> Solution:
     for name, factor in scale.items():
         p[_p_slice(prob, name)] *= factor
     w0 = np.array(prob.expand_fn(sol.w_opt, p)).ravel()
-    lbx, ubx = -np.inf * np.ones(len(w0)), np.inf * np.ones(len(w0))
-    lbx[prob.index["k"]] = 1e-3
-    t0 = time.perf_counter()
-    out = prob.solver(x0=w0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
-    solve_s = time.perf_counter() - t0
-    k_ref = float(sol.k / sol.w_opt[prob.index["k"]][0])
-    return _unpack(prob, np.array(out["x"]).ravel()[:prob.n_w], p, sol.layout, sol.model, k_ref, sigma,
-                   prob.solver.stats(), solve_s)
+    return _run_solver(prob, w0, p, sol.layout, sol.model, sol.k_ref, sigma)
 
 
-def adapt_field_error(found: Found, arc: Arc, settings: SmootherSettings, sigma: float) -> Found:
+def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) -> Found:
     """Raise the field error's level to what the answer says it is, where the readings resolve it.
 
     The case's level (``field_error_nT``) is the prior's RMS; where the spacecraft turns fast enough to tell a
@@ -2237,7 +2241,7 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
-    found = adapt_field_error(found, arc, settings, sigma)
+    found = adapt_field_error(found, settings, sigma)
     est = finish(found, arc, sigma)
     est.stats["sigma_meas_source"] = source
     est.stats["wall_s"] = time.perf_counter() - t_all

@@ -250,7 +250,7 @@ def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
                         dipole=est.dipole_Am2, field_error=est.field_error_gcrf_nT, w_opt=sol.w_opt, p_val=sol.p_val,
-                        k_ref=float(sol.k / sol.w_opt[sol.problem.index["k"]][0]), model=sol.model,
+                        k_ref=sol.k_ref, model=sol.model,
                         solver_stats={"status": sol.status, "success": sol.success,
                                       "iterations": sol.iterations, "solve_s": sol.solve_s})
 

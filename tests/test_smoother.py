@@ -833,14 +833,14 @@ def test_the_field_error_level_step_is_the_posteriors_second_moment(short_case):
     """One EM step of the field error's RMS magnitude: sqrt(mean over knots of |f̂|² + tr P_f), P_f from the
     dense covariance; on an arc without field error and a 30-nT prior it stays below the prior (the readings
     shrink it a little where they resolve it), so nothing is raised."""
-    sub, settings, sol = _field_solution(short_case)
+    _, settings, sol = _field_solution(short_case)
     cov, iF = sm.covariance(sol), sol.problem.index["F"]
     tr = np.diag(cov[iF, iF]).reshape(-1, 3).sum(axis=1) * sm.FE_SCALE_NT ** 2
     expected = np.sqrt(np.mean(np.sum(sol.f_knots ** 2, axis=1) + tr))
     assert sm.field_error_level(sol) == pytest.approx(expected, rel=1e-9)
     assert 5.0 < sm.field_error_level(sol) <= 30.0 * 1.01
     found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
-    out = sm.adapt_field_error(found, sub, settings, 1.0)
+    out = sm.adapt_field_error(found, settings, 1.0)
     assert out.solution is sol and "raised_to_nT" not in out.stats["field_error_level"]
 
 
@@ -853,7 +853,7 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
     for step, raised in ((50.0, 50.0), (400.0, 90.0)):
         monkeypatch.setattr(sm, "field_error_level", lambda s, step=step: step if s is sol else 0.0)
         found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
-        out = sm.adapt_field_error(found, sub, settings, 1.0)
+        out = sm.adapt_field_error(found, settings, 1.0)
         rec = out.stats["field_error_level"]
         assert rec["raised_to_nT"] == pytest.approx(raised) and out.solution is not sol
         assert "field error's level raised from 30" in out.stats["events"][-1]
@@ -862,4 +862,4 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
         assert np.all(after > before)
     # off: untouched
     found = sm.Found(solution=sol, chi2_robust=1.0, accepted=True, stats={"events": []})
-    assert sm.adapt_field_error(found, sub, dataclasses.replace(settings, adapt_field_error=False), 1.0) is found
+    assert sm.adapt_field_error(found, dataclasses.replace(settings, adapt_field_error=False), 1.0) is found
