@@ -307,11 +307,11 @@ _DIFF_ARGS = (0, 1, 2, 3, 4, 14, 17)
 
 
 def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (),
-                        jacobian: bool = False) -> tuple[ca.Function, ...]:
-    """`_make_interval_functions`, built once per shape; with ``jacobian`` its Jacobian function alone,
-    built on first use (a shape's continuation stages never linearise; its SX Jacobian costs several
-    times the fit and slot functions)."""
-    key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals), bool(jacobian))
+                        jacobian: str = "") -> tuple[ca.Function, ...]:
+    """`_make_interval_functions`, built once per shape; with ``jacobian`` ("fit" or "slots") one of its
+    Jacobian functions alone, built on first use (a shape's continuation stages never linearise; the
+    SX Jacobian with the slots costs several times the fit and slot functions)."""
+    key = (tuple(np.ravel(inertia.J)), int(S), int(P), tuple(normals), jacobian)
     if key not in _INTERVALS:
         while len(_INTERVALS) >= 4 * MAX_CACHED_PROBLEMS:
             _INTERVALS.pop(next(iter(_INTERVALS)))
@@ -320,7 +320,7 @@ def _interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (
 
 
 def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tuple = (),
-                             jacobian: bool = False) -> tuple[ca.Function, ...]:
+                             jacobian: str = "") -> tuple[ca.Function, ...]:
     """One shooting interval: P RK4 steps from x0, and the states and residuals at its S slots.
 
     Inputs: x0 (7), m (3) A m², tau (3) N m, k, c (3) sensor units, h the
@@ -335,12 +335,14 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     interpolation (error ~φ⁴/384 for a rotation φ per step), so the readings
     cost an interpolation each instead of an RK4 step each.
     Returns the fit function, outputs x_end (7) and e (S) raw residuals
-    (y − ŷ)·w, and the slot function, output xs (7, S) slot states; with
-    ``jacobian`` instead the 1-tuple of the Jacobian function: those outputs
-    stacked (7 + 8 S) and their Jacobian with respect to x0, m, tau, k, c,
-    d, fe (the covariances' linearisation, `_Problem.linear_jacobians`: built
-    once per interval shape and shared by every problem of that shape, where
-    a Jacobian of the whole NLP's graph was built anew for each).
+    (y − ŷ)·w, and the slot function, output xs (7, S) slot states.  With
+    ``jacobian`` instead the 1-tuple of a Jacobian function with respect to
+    x0, m, tau, k, c, d, fe (built once per interval shape and shared by
+    every problem of that shape, where a Jacobian of the whole NLP's graph
+    was built anew for each): "slots", those outputs stacked (7 + 8 S) and
+    their Jacobian (the covariances' linearisation,
+    `_Problem.linear_jacobians`); "fit", x_end, e and their two Jacobians
+    (7 and S rows: the solver's, `_solver_derivatives`).
     """
     x0 = ca.SX.sym("x0", 7)
     m = ca.SX.sym("m", 3)
@@ -386,12 +388,15 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
         yhat = dyn.reading(q[:, s], bs[:, s] + fe, oh[:, s], k, ca.DM.zeros(3)) + ca.dot(oh[:, s], c)
         es.append(w[s] * (y[s] - yhat))
     args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
-    if jacobian:
+    din = ca.vertcat(*(args[i] for i in _DIFF_ARGS))
+    if jacobian == "slots":
         # the outputs (x_end, e, vec xs) and their Jacobian with respect to the differentiable inputs
         # (x0, m, tau, k, c, d, fe): one dense block per interval
         outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
-        din = ca.vertcat(*(args[i] for i in _DIFF_ARGS))
         return (ca.Function("interval_jac", args, [outs, ca.jacobian(outs, din)]),)
+    if jacobian == "fit":
+        e = ca.vertcat(*es)
+        return (ca.Function("interval_fit_jac", args, [x, e, ca.jacobian(x, din), ca.jacobian(e, din)]),)
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
     return fit, slots
@@ -480,7 +485,7 @@ def _linear_parts(shape: tuple, M: int, S: int, threads: int, wfull, pvec, args:
     residuals with respect to the raw residuals (the robust kernel), and of the priors; ``expand``:
     d wfull / d w (the copies).
     """
-    interval_jac, = _interval_functions(*shape, jacobian=True)
+    interval_jac, = _interval_functions(*shape, jacobian="slots")
     diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                   # x0, m, tau, k, c, d, fe: (n_in, M)
     n_in = int(diff.shape[0])
     XE = ca.MX.sym("XE", 7, M)
@@ -494,6 +499,41 @@ def _linear_parts(shape: tuple, M: int, S: int, threads: int, wfull, pvec, args:
                             [ca.jacobian(g, XE), ca.jacobian(g, wfull), ca.jacobian(e, ER), ca.jacobian(E_prior, wfull)]),
         "expand": ca.Function("jac_expand", [wvec, pvec], [ca.jacobian(wfull_of_w, wvec)]),
     }
+
+
+def _block_diagonal(mapped: ca.MX, block: ca.Sparsity, M: int) -> ca.MX:
+    """A mapped function's output (its M blocks of sparsity ``block`` side by side) as one block-diagonal
+    matrix: both list the same nonzeros in the same (column-major) order."""
+    return ca.MX(ca.diagcat(*[block] * M), mapped.nz[:])
+
+
+def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: list, continuity,
+                        readings) -> dict:
+    """The constraints' Jacobian and the readings' residual Jacobian with respect to wfull, for IPOPT.
+
+    Assembled from each interval's own SX Jacobian (mapped) instead of CasADi's MX Jacobian through
+    the map, which casadi 3.8 builds ~3x slower than 3.7 (1.7 s against 0.5 s on a 1-h arc, whatever its
+    options; docs/design/smoother.md): d g / d wfull = d g / d x_end · blockdiag(d x_end / d in) · d in /
+    d wfull + the explicit part, and alike for the readings.  Every derivative is still CasADi's; what is
+    assembled here is only where the blocks go (as `_Problem.linear_jacobians` does numerically).
+    Returns also the values g_core and e_read from the same interval evaluation.
+    """
+    fit_jac, = _interval_functions(*shape, jacobian="fit")
+    mapped = fit_jac.map(M, "thread", threads) if threads > 1 else fit_jac.map(M)
+    x_end, e_raw, Jx, Je = mapped(*args)
+    diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                # x0, m, tau, k, c, d, fe: (n_in, M)
+    A = ca.jacobian(ca.vec(diff), wfull)                             # linear: scalings and copies
+    S = int(e_raw.shape[0])
+    XE = ca.MX.sym("XE", 7, M)
+    ER = ca.MX.sym("ER", S, M)
+    tail = ca.Function("solver_tail", [wfull, pvec, XE, ER],
+                       [ca.jacobian(continuity(XE), XE), ca.jacobian(continuity(XE), wfull),
+                        ca.jacobian(readings(ER), ER)])
+    dg_dx, dg_dw, de_de = tail(wfull, pvec, x_end, e_raw)
+    Bx = _block_diagonal(Jx, fit_jac.sparsity_out(2), M)
+    Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
+    return {"g_core": continuity(x_end), "e_read": readings(e_raw),
+            "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A))}
 
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
@@ -655,15 +695,25 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         opts.update({"ipopt.acceptable_iter": 1, "ipopt.acceptable_tol": 1.0, "ipopt.acceptable_dual_inf_tol": 1.0,
                      "ipopt.acceptable_constr_viol_tol": 1e-6,
                      "ipopt.acceptable_obj_change_tol": OBJ_CHANGE_STOP / max(1.0, 0.5 * n_read)})
-    J = None
-    J_prior = ca.jacobian(E_prior, wfull) if lifted_residuals else None     # constant: the priors are linear
+    J_prior = ca.jacobian(E_prior, wfull)          # constant: the priors are linear
+    d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings)
+    if lifted_residuals:
+        n_r = int(R.shape[0])
+        jac_g = ca.vertcat(ca.horzcat(d["G_core"], ca.MX(d["G_core"].shape[0], n_r)),
+                           ca.horzcat(ca.jacobian(g_lift, wfull), ca.MX(int(g_lift.shape[0]), n_r)),
+                           ca.horzcat(-d["J_read"], ca.MX.eye(n_r)))
+        g_d = ca.vertcat(d["g_core"], g_lift, R - d["e_read"])
+    else:
+        jac_g = ca.vertcat(d["G_core"], ca.jacobian(g_lift, wfull))
+        g_d = ca.vertcat(d["g_core"], g_lift)
+        J = ca.vertcat(d["J_read"], J_prior)
+    opts["jac_g"] = ca.Function("nlp_jac_g", [x_nlp, pvec], [g_d, jac_g], ["x", "p"], ["g", "jac_g_x"])
     if settings.hessian == "gauss-newton":
         sig = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", g.shape[0])
         if lifted_residuals:
             H = ca.triu(sig * ca.diagcat(ca.mtimes(J_prior.T, J_prior), ca.MX.eye(n_read)))
         else:
-            J = ca.jacobian(E, wfull)
             H = ca.triu(sig * ca.mtimes(J.T, J))
         opts["hess_lag"] = ca.Function("nlp_hess_l", [x_nlp, pvec, sig, lam_g], [H],
                                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
@@ -690,7 +740,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         # the linearisation's ingredients (`_Problem.linear_jacobians`): the intervals' shape, their inputs,
         # and how the constraints and the residuals are made of the intervals' outputs
         symbols={"lin": ((inertia, S, n_steps, normals), M, S, threads, wfull, pvec, args, continuity, readings,
-                         E_prior, wvec, wfull_of_w)},
+                         E_prior, wvec, wfull_of_w),
+                 "nlp": nlp, "E": E},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0

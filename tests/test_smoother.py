@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -159,6 +160,41 @@ def test_casadi_jacobians_match_finite_differences(short_case, knotted, panels, 
             wm[col] -= h
             fd = (fun(wp) - fun(wm)) / (2 * h)
             assert np.allclose(J[:, col], fd, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(fd).max())), (name, col)
+
+
+@pytest.mark.parametrize("knotted, panels, field, lifted",
+                         [(False, False, False, False), (True, True, True, False), (True, True, True, True)],
+                         ids=["constant", "knotted-with-faces-and-field-error", "the-same-with-lifted-residuals"])
+def test_the_solvers_derivatives_are_casadis_own(short_case, knotted, panels, field, lifted):
+    """IPOPT's constraint Jacobian and Gauss-Newton Hessian, assembled from the intervals' own Jacobians
+    (`_solver_derivatives`), equal CasADi's automatic derivatives of the NLP."""
+    case, arc, truth = short_case
+    settings = SmootherSettings(robust="huber", dipole="linear" if knotted else "constant", dipole_knot_s=40.0,
+                                bias="linear" if knotted else "constant", bias_knot_s=40.0,
+                                panels="on" if panels else "off", field_error_nT=30.0 if field else 0.0,
+                                field_error_knot_s=30.0)
+    sub = arc.slice(0.0, 120.0)
+    layout = _layout(sub, truth, settings)
+    model = sm.make_model(settings, sub.t_s[0], sub.t_s[-1], settings.dipole)
+    prob = sm.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings, lifted_residuals=lifted)
+    nlp = prob.symbols["nlp"]
+    x, pv = nlp["x"], nlp["p"]
+    init = _truth_initial(sub, truth, layout, model)
+    p = sm._parameters(prob, sub, layout, model, settings, 1.0, init.k, sm.Prior())
+    w = sm._pack(prob, init, init.k, model, layout.M)
+    rng = np.random.default_rng(4)
+    xv = np.array(prob.expand_fn(w, p)).ravel() + 1e-3 * rng.standard_normal(x.shape[0])
+    jac_g = prob.solver.get_function("nlp_jac_g")
+    ad = ca.Function("ad", [x, pv], [ca.jacobian(nlp["g"], x), nlp["g"]])
+    J_ad, g_ad = (np.array(v) for v in ad(xv, p))
+    g_h, J_h = (np.array(v) for v in jac_g(xv, p))
+    np.testing.assert_allclose(g_h, g_ad, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(J_h, J_ad, rtol=1e-9, atol=1e-9 * np.abs(J_ad).max())
+    if not lifted:
+        # the Gauss-Newton Hessian: JᵀJ of the stacked residuals E, whose Jacobian is CasADi's
+        J_E = np.array(ca.Function("ad_E", [x, pv], [ca.jacobian(prob.symbols["E"], x)])(xv, p))
+        H = np.array(prob.solver.get_function("nlp_hess_l")(xv, p, 1.0, np.zeros(jac_g.size1_out(0))))
+        np.testing.assert_allclose(H, np.triu(J_E.T @ J_E), rtol=1e-9, atol=1e-9 * np.abs(H).max())
 
 
 def _knotted_400s(short_case, perturbation, seed):
