@@ -698,10 +698,9 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     J_prior = ca.jacobian(E_prior, wfull)          # constant: the priors are linear
     d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings)
     if lifted_residuals:
-        n_r = int(R.shape[0])
-        jac_g = ca.vertcat(ca.horzcat(d["G_core"], ca.MX(d["G_core"].shape[0], n_r)),
-                           ca.horzcat(ca.jacobian(g_lift, wfull), ca.MX(int(g_lift.shape[0]), n_r)),
-                           ca.horzcat(-d["J_read"], ca.MX.eye(n_r)))
+        jac_g = ca.vertcat(ca.horzcat(d["G_core"], ca.MX(d["G_core"].shape[0], n_read)),
+                           ca.horzcat(ca.jacobian(g_lift, wfull), ca.MX(int(g_lift.shape[0]), n_read)),
+                           ca.horzcat(-d["J_read"], ca.MX.eye(n_read)))
         g_d = ca.vertcat(d["g_core"], g_lift, R - d["e_read"])
     else:
         jac_g = ca.vertcat(d["G_core"], ca.jacobian(g_lift, wfull))
