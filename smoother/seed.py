@@ -15,6 +15,9 @@ The published batch method (`de_batch`) is here too: DE over
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -76,23 +79,72 @@ def _propagator(inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
     the DE search of a 120-s sub-arc (240 candidates, 2-s steps): the step as
     numpy operations cost ~10x more (per-operation overhead); one call per
     step 3.4 s of calls against 2.5 s; a map on two threads 4.6 s, slower
-    than serial (docs/design/smoother.md).
+    than serial (docs/design/smoother.md).  The step itself is compiled when
+    a compiler is at hand (`_step_function`).
     """
     key = (tuple(np.ravel(inertia.J)), int(n), int(steps))
     with _PROPAGATORS_LOCK:          # `in_threads` asks from several threads; build each shape once
         return _propagator_locked(key, inertia, n, steps)
 
 
-def _propagator_locked(key, inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
-    f = _PROPAGATORS.pop(key, None)
+#: The search's RK4 step per inertia, compiled or not (`_step_function`).
+_STEPS: dict = {}
+#: gcc flags of the compiled step: no contraction into fused multiply-adds, so that the compiled step
+#: computes what CasADi's virtual machine computes, operation for operation (bit-identical states)
+JIT_FLAGS = ("-O2", "-ffp-contract=off")
+
+
+def jit_wanted() -> bool:
+    """Whether the search's step is compiled: ``SMOOTHER_JIT`` (0/off/false/no: never), and a gcc on PATH."""
+    if os.environ.get("SMOOTHER_JIT", "").strip().lower() in ("0", "off", "false", "no"):
+        return False
+    return shutil.which("gcc") is not None
+
+
+def _step_function(inertia: dyn.Inertia) -> ca.Function:
+    """One RK4 step of the model (`dynamics.rk4_step`, quaternion renormalised) on z = (x, m, tau).
+
+    Compiled to C by CasADi's JIT (gcc, `JIT_FLAGS`) when `jit_wanted`, else run by CasADi's virtual
+    machine.  Measured (2026-12-17, the DE search's 120-member batches over a 120-s sub-arc): 68 ms a
+    propagation in the virtual machine, 14 ms compiled (20 ms with -O1, 19 with -O3), the same states to
+    the last bit; 0.4 s to compile, once per inertia and process.  A failed compilation falls back to the
+    virtual machine.
+    """
+    key = tuple(np.ravel(inertia.J))
+    f, _ = _STEPS.get(key, (None, False))
     if f is None:
         z = ca.SX.sym("z", 13)
         dt = ca.SX.sym("dt")
         b0, b1, r0, r1 = (ca.SX.sym(name, 3) for name in ("b0", "b1", "r0", "r1"))
         xn = dyn.rk4_step(z[:7], dt, z[7:10], b0, b1, r0, r1, z[10:13], inertia)
         zn = ca.vertcat(xn[:4] / ca.norm_2(xn[:4]), xn[4:], z[7:])
-        one = ca.Function("seed_step", [z, dt, b0, b1, r0, r1], [zn])
-        f = one.mapaccum("seed_propagation", int(steps))
+        args = [z, dt, b0, b1, r0, r1]
+        if jit_wanted():
+            opts = {"jit": True, "compiler": "shell",
+                    "jit_options": {"flags": list(JIT_FLAGS), "verbose": False,
+                                    "directory": tempfile.gettempdir() + os.sep}}
+            try:
+                f = ca.Function("seed_step", args, [zn], opts)
+            except RuntimeError:
+                f = None
+        compiled = f is not None
+        if f is None:
+            f = ca.Function("seed_step", args, [zn])
+        _STEPS[key] = (f, compiled)
+    return f
+
+
+def step_compiled(inertia: dyn.Inertia) -> bool:
+    """Whether the search's step for this inertia runs compiled (`_step_function`)."""
+    with _PROPAGATORS_LOCK:
+        _step_function(inertia)
+        return _STEPS[tuple(np.ravel(inertia.J))][1]
+
+
+def _propagator_locked(key, inertia: dyn.Inertia, n: int, steps: int) -> ca.Function:
+    f = _PROPAGATORS.pop(key, None)
+    if f is None:
+        f = _step_function(inertia).mapaccum("seed_propagation", int(steps))
         if n > 1:
             f = f.map("seed_propagation_batch", "serial", int(n), [1, 2, 3, 4, 5], [])
         while len(_PROPAGATORS) >= _MAX_PROPAGATORS:

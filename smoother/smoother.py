@@ -1811,6 +1811,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
         "n_readings": int(np.sum(sol.layout.reading >= 0)),
         "seed": {"wall_s": seed_wall, "evaluations": seed_evals, "rms": sd.rms, "covered_s": sd.covered_s,
+                 "compiled_step": seedmod.step_compiled(inertia),
                  "cost_history": sd.history},
         "attempts": attempts, "events": events, "iterations": sol.iterations,
         "build_s": sum(s["build_s"] for a in attempts for s in a["stages"]),

@@ -7,6 +7,7 @@ same path a user's case takes (case.toml -> pipeline.build_arc).
 from __future__ import annotations
 
 import dataclasses
+import shutil
 
 import casadi as ca
 import numpy as np
@@ -711,6 +712,28 @@ def test_the_seeds_cost_split_over_threads_is_the_same_to_the_last_bit(short_cas
     assert np.array_equal(got["1"], got["2"]) and np.array_equal(got["1"], got["3"])
     # and the chunks are those of a candidate alone
     assert np.array_equal(sd._residuals(z[57:58], sub, prop, inertia)[0], got["1"][57])
+
+
+def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_bit(short_case, monkeypatch):
+    """With a compiler at hand the search's RK4 step is compiled (`seed._step_function`); its states equal
+    CasADi's virtual machine's exactly, so the search takes the same path on a machine without gcc
+    (or with ``SMOOTHER_JIT=0``)."""
+    from smoother import seed as sd
+
+    case, arc, _ = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    prop = sd.step_grid(arc.slice(arc.t_s[0], arc.t_s[0] + 120.0), 2.0)
+    rng = np.random.default_rng(5)
+    x0 = np.concatenate([att.from_rotvec(rng.normal(size=(7, 3))), np.radians(3 * rng.normal(size=(7, 3)))], axis=1)
+    m = 0.05 * rng.normal(size=(7, 3))
+    got = {}
+    for jit in ("1", "0"):
+        monkeypatch.setenv("SMOOTHER_JIT", jit)
+        monkeypatch.setattr(sd, "_STEPS", {})
+        monkeypatch.setattr(sd, "_PROPAGATORS", {})
+        got[jit] = sd.propagate(x0, prop, m, inertia)
+        assert sd.step_compiled(inertia) == (jit == "1" and shutil.which("gcc") is not None)
+    assert np.array_equal(got["1"], got["0"])
 
 
 def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, monkeypatch):
