@@ -2249,6 +2249,28 @@ def resolve_with_priors(sol: Solution, scale: dict, sigma: float) -> Solution:
     return _run_solver(prob, w0, p, sol.layout, sol.model, sol.k_ref, sigma)
 
 
+def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -> tuple:
+    """One EM step of the field error's level from an accepted answer, and the re-solve it may call for.
+
+    Returns (the re-solved answer, or None where the level stays or the re-solve is not kept; the level the
+    answer is at, nT; the record; the event line, or None).  `adapt_field_error` has the reasoning.
+    """
+    level0 = settings.field_error_nT
+    step = field_error_level(sol)
+    record = {"level_nT": level0, "em_step_nT": step}
+    if step <= FIELD_LEVEL_TRIGGER * level0:
+        return None, level0, record, None
+    level = min(step, FIELD_LEVEL_MAX * level0)
+    r = level / level0
+    alt = resolve_with_priors(sol, {"prior_f0": r, "prior_f": r}, sigma)
+    alt_chi2 = alt.chi2_robust(sigma)
+    record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations, chi2_robust=alt_chi2)
+    if alt.success and alt_chi2 <= settings.chi2_accept:
+        return alt, level, record, (f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step "
+                                    f"from the answer: {step:.3g} nT), re-solved: robust chi2/n {alt_chi2:.4g}")
+    return None, level0, record, f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}"
+
+
 def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) -> Found:
     """Raise the field error's level to what the answer says it is, where the readings resolve it.
 
@@ -2260,29 +2282,19 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
     most `FIELD_LEVEL_MAX` times the case's level: where the model misses something else (a rigid answer
     against a 46 % dipole variation) the field states absorb it and the step inflates the level (6 nT true,
     38 stepped), which widens the sigma the way it should (NEES 18.5 -> 14.2) at a small cost (0.300 ->
-    0.308 deg).  docs/design/smoother.md has the measurements.
+    0.308 deg).  docs/design/smoother.md has the measurements.  Windows do the same on their first window
+    and keep the level for the rest (`windows.adapt_window_field_level`).
     """
     sol = found.solution
     if not (found.accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field):
         return found
-    level0 = settings.field_error_nT
-    step = field_error_level(sol)
-    record = {"level_nT": level0, "em_step_nT": step}
-    events = list(found.stats.get("events", []))
-    if step > FIELD_LEVEL_TRIGGER * level0:
-        level = min(step, FIELD_LEVEL_MAX * level0)
-        r = level / level0
-        alt = resolve_with_priors(sol, {"prior_f0": r, "prior_f": r}, sigma)
-        alt_chi2 = alt.chi2_robust(sigma)
-        record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations,
-                      chi2_robust=alt_chi2)
-        if alt.success and alt_chi2 <= settings.chi2_accept:
-            events.append(f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step from the "
-                          f"answer: {step:.3g} nT), re-solved: robust chi2/n {alt_chi2:.4g}")
-            stats = dict(found.stats, field_error_level=record, events=events, chi2_robust=alt_chi2,
-                         chi2_per_reading=alt.chi2)
-            return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
-        events.append(f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}")
+    alt, _, record, event = raise_field_level(sol, settings, sigma)
+    events = list(found.stats.get("events", [])) + ([event] if event else [])
+    if alt is not None:
+        alt_chi2 = record["chi2_robust"]
+        stats = dict(found.stats, field_error_level=record, events=events, chi2_robust=alt_chi2,
+                     chi2_per_reading=alt.chi2)
+        return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
     return dataclasses.replace(found, stats=dict(found.stats, field_error_level=record, events=events))
 
 

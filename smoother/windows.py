@@ -480,6 +480,28 @@ def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> Parameter
                            constant=False)
 
 
+def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
+                             sigma: float) -> tuple:
+    """The field error's level of the whole run from its first window, as a single arc raises it
+    (`smoother.adapt_field_error`): one EM step from the window's answer; above the trigger the window is
+    re-solved at the raised level, and every later window keeps it (its Gauss-Markov prior is the run's).
+    Measured on a 2-h arc of a fast 12U (5.26 deg/s) under 52 nT of unmodelled field: docs/design/windows.md.
+    Returns the window's (solution, result) and the settings for the rest of the run.
+    """
+    if not (r.accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field):
+        return sol, r, settings
+    alt, level, record, event = sm.raise_field_level(sol, settings, sigma)
+    r.record["field_error_level"] = dict(record, kept=alt is not None)
+    if event is not None:
+        r.record["events"].append({"t_s": w.start_s, "kind": "field error level",
+                                   "detail": event + ("; kept for every window" if alt is not None else "")})
+    if alt is None:
+        return sol, r, settings
+    rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2)
+    return alt, _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec), \
+        dataclasses.replace(settings, field_error_nT=level)
+
+
 def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float):
     """Resolve ``panels = "auto"`` for every window on the first window's readings.
 
@@ -541,6 +563,10 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     elif auto:
         settings, panels_choice, first_seed, first_found = _process_model(
             arc.slice(windows[0].start_s, windows[0].stop_s), inertia, settings, seed_settings, sigma)
+    raised = (done[0].record.get("field_error_level") or {}) if done else {}
+    if raised.get("kept"):
+        # raised by the run that wrote the checkpoints on its first window (`adapt_window_field_level`)
+        settings = dataclasses.replace(settings, field_error_nT=raised["raised_to_nT"])
     bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
@@ -601,6 +627,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
                               extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
                               found=first_found if w is windows[0] else None)
+        if w is windows[0]:
+            sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
         if auto and w is windows[0]:
             r.record["process_model"] = {"panels": settings.panels, "choice": panels_choice}
         first_found = None
@@ -620,6 +648,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                   sigma_source, t_all, len(done))
     est.stats["panels"] = settings.panels
     est.stats["panels_choice"] = panels_choice
+    if records and "field_error_level" in records[0]:
+        est.stats["field_error_level"] = records[0]["field_error_level"]
     return est
 
 

@@ -369,3 +369,40 @@ def test_a_windowed_run_lets_the_smoothers_fits_check_the_banks_walk(monkeypatch
     settings, record, _, first_found = wn._process_model("first", None, SmootherSettings(panels="auto"),
                                                          SeedSettings(), 1.0)
     assert calls == [] and first_found is None and settings.panels == "on"
+
+
+def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_keeps_it(arc_20min, tmp_path,
+                                                                                        monkeypatch):
+    """`windows.adapt_window_field_level`: where the first window's EM step of the field error's level is above
+    the trigger (here made so: the arc has no field error), that window is re-solved at the raised level,
+    every later window keeps it, and a resumed run restores it from the first window's checkpoint."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
+    seed = SeedSettings(population=120, generations=40)
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    steps, seen = [], []
+    monkeypatch.setattr(sm, "field_error_level", lambda sol: steps.append(sol) or 2.0 * settings.field_error_nT)
+    solve = wn.solve_window
+
+    def spy(arc_, w, prev, prev_chi2, inertia_, settings_, *args, **kwargs):
+        seen.append((w.start_s, settings_.field_error_nT))
+        return solve(arc_, w, prev, prev_chi2, inertia_, settings_, *args, **kwargs)
+
+    monkeypatch.setattr(wn, "solve_window", spy)
+    est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck")
+    level = 2.0 * settings.field_error_nT
+    assert est.success and est.stats["n_windows_accepted"] == 3
+    assert len(steps) == 1                                              # one step, on the first window
+    assert [lv for _, lv in seen] == [settings.field_error_nT, level, level]
+    record = est.stats["field_error_level"]
+    assert record["kept"] and record["raised_to_nT"] == level and record["em_step_nT"] == level
+    assert any(e["kind"] == "field error level" for e in est.stats["windows"][0]["events"])
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
+    # resumed after the last window was lost: the level comes from the first window's checkpoint
+    sorted((tmp_path / "ck").glob("window-*.npz"))[-1].unlink()
+    seen.clear()
+    again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
+    assert again.stats["resumed_windows"] == 2 and [lv for _, lv in seen] == [level] and len(steps) == 1
+    np.testing.assert_array_equal(again.q, est.q)
