@@ -75,10 +75,11 @@ class SmootherSettings:
     field_error_correlation_s: float = _f(300.0, "correlation time of that field along the orbit, s", minimum=0.0,
                                           exclusive_minimum=True)
     field_error_knot_s: float = _f(60.0, "spacing of the field-error knots, s", minimum=0.0, exclusive_minimum=True)
-    adapt_field_error: bool = _f(True, "single arcs: when one EM step from the answer puts the field error's RMS "
-                                 "above 1.2 field_error_nT (the readings resolve a larger field than the prior's), "
-                                 "re-solve once with the level raised to it (at most 3x): accuracy and honest "
-                                 "sigma on fast rotators under a disturbed field (docs/design/smoother.md)")
+    adapt_field_error: bool = _f(True, "when one EM step from the answer (a windowed run's: from its first window) "
+                                 "puts the field error's RMS above 1.2 field_error_nT (the readings resolve a "
+                                 "larger field than the prior's), re-solve once with the level raised to it (at "
+                                 "most 3x; a windowed run keeps it for every window): accuracy and honest sigma on "
+                                 "fast rotators under a disturbed field (docs/design/smoother.md, windows.md)")
     rigid_check: bool = _f(True, "after the solve, refit with the rigid model (constant bias, no process torque, "
                            "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
                            "consistent with white noise (within 4 sqrt(2/n) of 1): the readings then hold "
