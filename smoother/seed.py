@@ -111,27 +111,26 @@ def _step_function(inertia: dyn.Inertia) -> ca.Function:
     virtual machine.
     """
     key = tuple(np.ravel(inertia.J))
-    f, _ = _STEPS.get(key, (None, False))
-    if f is None:
+    if key not in _STEPS:
         z = ca.SX.sym("z", 13)
         dt = ca.SX.sym("dt")
         b0, b1, r0, r1 = (ca.SX.sym(name, 3) for name in ("b0", "b1", "r0", "r1"))
         xn = dyn.rk4_step(z[:7], dt, z[7:10], b0, b1, r0, r1, z[10:13], inertia)
         zn = ca.vertcat(xn[:4] / ca.norm_2(xn[:4]), xn[4:], z[7:])
         args = [z, dt, b0, b1, r0, r1]
-        if jit_wanted():
-            opts = {"jit": True, "compiler": "shell",
-                    "jit_options": {"flags": list(JIT_FLAGS), "verbose": False,
-                                    "directory": tempfile.gettempdir() + os.sep}}
-            try:
-                f = ca.Function("seed_step", args, [zn], opts)
-            except RuntimeError:
-                f = None
-        compiled = f is not None
-        if f is None:
-            f = ca.Function("seed_step", args, [zn])
-        _STEPS[key] = (f, compiled)
-    return f
+        f = _compiled("seed_step", args, [zn]) if jit_wanted() else None
+        _STEPS[key] = (f, True) if f is not None else (ca.Function("seed_step", args, [zn]), False)
+    return _STEPS[key][0]
+
+
+def _compiled(name: str, args: list, outs: list) -> ca.Function | None:
+    """The SX function compiled by CasADi's JIT (gcc, `JIT_FLAGS`, in the temp directory), None if that fails."""
+    opts = {"jit": True, "compiler": "shell",
+            "jit_options": {"flags": list(JIT_FLAGS), "verbose": False, "directory": tempfile.gettempdir() + os.sep}}
+    try:
+        return ca.Function(name, args, outs, opts)
+    except RuntimeError:
+        return None
 
 
 def step_compiled(inertia: dyn.Inertia) -> bool:

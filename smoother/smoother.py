@@ -486,19 +486,32 @@ def _linear_parts(shape: tuple, M: int, S: int, threads: int, wfull, pvec, args:
     d wfull / d w (the copies).
     """
     interval_jac, = _interval_functions(*shape, jacobian="slots")
-    diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                   # x0, m, tau, k, c, d, fe: (n_in, M)
-    n_in = int(diff.shape[0])
-    XE = ca.MX.sym("XE", 7, M)
-    ER = ca.MX.sym("ER", S, M)
-    g, e = continuity(XE), readings(ER)
+    n_in, d_inputs = _input_jacobian(args, wfull)
     return {
         "M": M, "S": S, "n_in": n_in, "n_lifted": int(wfull.shape[0]),
         "map": interval_jac.map(M, "thread", threads) if threads > 1 else interval_jac.map(M),
-        "inputs": ca.Function("interval_inputs", [wfull, pvec], list(args) + [ca.jacobian(ca.vec(diff), wfull)]),
-        "tail": ca.Function("linear_tail", [wfull, pvec, XE, ER],
-                            [ca.jacobian(g, XE), ca.jacobian(g, wfull), ca.jacobian(e, ER), ca.jacobian(E_prior, wfull)]),
+        "inputs": ca.Function("interval_inputs", [wfull, pvec], list(args) + [d_inputs]),
+        "tail": _tail_function("linear_tail", M, S, wfull, pvec, continuity, readings, ca.jacobian(E_prior, wfull)),
         "expand": ca.Function("jac_expand", [wvec, pvec], [ca.jacobian(wfull_of_w, wvec)]),
     }
+
+
+def _input_jacobian(args: list, wfull) -> tuple[int, ca.MX]:
+    """The number of differentiable inputs per interval (x0, m, tau, k, c, d, fe) and the Jacobian of all
+    of them, stacked interval by interval, with respect to wfull (linear: scalings and copies)."""
+    diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                   # (n_in, M)
+    return int(diff.shape[0]), ca.jacobian(ca.vec(diff), wfull)
+
+
+def _tail_function(name: str, M: int, S: int, wfull, pvec, continuity, readings, *extra) -> ca.Function:
+    """(wfull, p, x_end (7, M), e_raw (S, M)) -> the Jacobians of the constraints with respect to the
+    intervals' end states and (explicitly) to wfull, of the residuals with respect to the raw residuals (the
+    robust kernel), then ``extra``: how the constraints and residuals are made of the intervals' outputs."""
+    XE = ca.MX.sym("XE", 7, M)
+    ER = ca.MX.sym("ER", S, M)
+    g, e = continuity(XE), readings(ER)
+    return ca.Function(name, [wfull, pvec, XE, ER], [ca.jacobian(g, XE), ca.jacobian(g, wfull), ca.jacobian(e, ER),
+                                                      *extra])
 
 
 def _block_diagonal(mapped: ca.MX, block: ca.Sparsity, M: int) -> ca.MX:
@@ -521,14 +534,8 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     fit_jac, = _interval_functions(*shape, jacobian="fit")
     mapped = fit_jac.map(M, "thread", threads) if threads > 1 else fit_jac.map(M)
     x_end, e_raw, Jx, Je = mapped(*args)
-    diff = ca.vertcat(*(args[i] for i in _DIFF_ARGS))                # x0, m, tau, k, c, d, fe: (n_in, M)
-    A = ca.jacobian(ca.vec(diff), wfull)                             # linear: scalings and copies
-    S = int(e_raw.shape[0])
-    XE = ca.MX.sym("XE", 7, M)
-    ER = ca.MX.sym("ER", S, M)
-    tail = ca.Function("solver_tail", [wfull, pvec, XE, ER],
-                       [ca.jacobian(continuity(XE), XE), ca.jacobian(continuity(XE), wfull),
-                        ca.jacobian(readings(ER), ER)])
+    _, A = _input_jacobian(args, wfull)
+    tail = _tail_function("solver_tail", M, int(e_raw.shape[0]), wfull, pvec, continuity, readings)
     dg_dx, dg_dw, de_de = tail(wfull, pvec, x_end, e_raw)
     Bx = _block_diagonal(Jx, fit_jac.sparsity_out(2), M)
     Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
@@ -2249,6 +2256,11 @@ def resolve_with_priors(sol: Solution, scale: dict, sigma: float) -> Solution:
     return _run_solver(prob, w0, p, sol.layout, sol.model, sol.k_ref, sigma)
 
 
+def adapts_field_level(sol: Solution, settings: SmootherSettings, accepted: bool) -> bool:
+    """Whether an answer's field-error level is adapted: accepted, the setting on, and a field error estimated."""
+    return bool(accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field)
+
+
 def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -> tuple:
     """One EM step of the field error's level from an accepted answer, and the re-solve it may call for.
 
@@ -2285,10 +2297,9 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
     0.308 deg).  docs/design/smoother.md has the measurements.  Windows do the same on their first window
     and keep the level for the rest (`windows.adapt_window_field_level`).
     """
-    sol = found.solution
-    if not (found.accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field):
+    if not adapts_field_level(found.solution, settings, found.accepted):
         return found
-    alt, _, record, event = raise_field_level(sol, settings, sigma)
+    alt, _, record, event = raise_field_level(found.solution, settings, sigma)
     events = list(found.stats.get("events", [])) + ([event] if event else [])
     if alt is not None:
         alt_chi2 = record["chi2_robust"]

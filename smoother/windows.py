@@ -488,7 +488,7 @@ def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: 
     Measured on a 2-h arc of a fast 12U (5.26 deg/s) under 52 nT of unmodelled field: docs/design/windows.md.
     Returns the window's (solution, result) and the settings for the rest of the run.
     """
-    if not (r.accepted and settings.adapt_field_error and settings.field_error_nT > 0 and sol.model.n_field):
+    if not sm.adapts_field_level(sol, settings, r.accepted):
         return sol, r, settings
     alt, level, record, event = sm.raise_field_level(sol, settings, sigma)
     r.record["field_error_level"] = dict(record, kept=alt is not None)
@@ -629,8 +629,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                               found=first_found if w is windows[0] else None)
         if w is windows[0]:
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
-        if auto and w is windows[0]:
-            r.record["process_model"] = {"panels": settings.panels, "choice": panels_choice}
+            if auto:
+                r.record["process_model"] = {"panels": settings.panels, "choice": panels_choice}
         first_found = None
         if w.first and w.segment > 0:
             r.record["events"].insert(0, {"t_s": w.start_s, "kind": "new segment",
