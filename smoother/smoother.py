@@ -2276,7 +2276,8 @@ def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -
     r = level / level0
     alt = resolve_with_priors(sol, {"prior_f0": r, "prior_f": r}, sigma)
     alt_chi2 = alt.chi2_robust(sigma)
-    record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations, chi2_robust=alt_chi2)
+    record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations, chi2_robust=alt_chi2,
+                  solve_s=alt.solve_s)
     if alt.success and alt_chi2 <= settings.chi2_accept:
         return alt, level, record, (f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step "
                                     f"from the answer: {step:.3g} nT), re-solved: robust chi2/n {alt_chi2:.4g}")
@@ -2301,12 +2302,14 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
         return found
     alt, _, record, event = raise_field_level(found.solution, settings, sigma)
     events = list(found.stats.get("events", [])) + ([event] if event else [])
+    stats = dict(found.stats, field_error_level=record, events=events,
+                 solve_s=found.stats.get("solve_s", 0.0) + record.get("solve_s", 0.0))
     if alt is not None:
+        # the re-solve is the answer: its iterations and fit are the run's (its time is added above)
         alt_chi2 = record["chi2_robust"]
-        stats = dict(found.stats, field_error_level=record, events=events, chi2_robust=alt_chi2,
-                     chi2_per_reading=alt.chi2)
+        stats.update(chi2_robust=alt_chi2, chi2_per_reading=alt.chi2, iterations=alt.iterations)
         return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
-    return dataclasses.replace(found, stats=dict(found.stats, field_error_level=record, events=events))
+    return dataclasses.replace(found, stats=stats)
 
 
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:

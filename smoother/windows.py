@@ -497,7 +497,8 @@ def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: 
                                    "detail": event + ("; kept for every window" if alt is not None else "")})
     if alt is None:
         return sol, r, settings
-    rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2)
+    rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
+               iterations=r.record["iterations"] + alt.iterations)      # the window's work, the re-solve's too
     return alt, _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec), \
         dataclasses.replace(settings, field_error_nT=level)
 

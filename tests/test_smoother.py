@@ -911,10 +911,14 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
     assert same.success and np.allclose(same.w_opt, sol.w_opt, atol=1e-6)
     for step, raised in ((50.0, 50.0), (400.0, 90.0)):
         monkeypatch.setattr(sm, "field_error_level", lambda s, step=step: step if s is sol else 0.0)
-        found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
+        found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True,
+                         stats={"events": [], "iterations": -1, "solve_s": 100.0})
         out = sm.adapt_field_error(found, settings, 1.0)
         rec = out.stats["field_error_level"]
         assert rec["raised_to_nT"] == pytest.approx(raised) and out.solution is not sol
+        # the re-solve is the answer: its iterations are the run's, its time is added to the run's
+        assert out.stats["iterations"] == out.solution.iterations >= 0
+        assert out.stats["solve_s"] == pytest.approx(100.0 + out.solution.solve_s)
         assert "field error's level raised from 30" in out.stats["events"][-1]
         before = sm.to_estimate(sol, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
         after = sm.to_estimate(out.solution, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma

@@ -390,6 +390,13 @@ def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_ke
         return solve(arc_, w, prev, prev_chi2, inertia_, settings_, *args, **kwargs)
 
     monkeypatch.setattr(wn, "solve_window", spy)
+    adapt, before = wn.adapt_window_field_level, []
+
+    def adapt_spy(w, sol, r, *args):
+        before.append(r.record["iterations"])
+        return adapt(w, sol, r, *args)
+
+    monkeypatch.setattr(wn, "adapt_window_field_level", adapt_spy)
     est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck")
     level = 2.0 * settings.field_error_nT
     assert est.success and est.stats["n_windows_accepted"] == 3
@@ -397,6 +404,8 @@ def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_ke
     assert [lv for _, lv in seen] == [settings.field_error_nT, level, level]
     record = est.stats["field_error_level"]
     assert record["kept"] and record["raised_to_nT"] == level and record["em_step_nT"] == level
+    # the window's work counts the re-solve's iterations too
+    assert est.stats["windows"][0]["iterations"] == before[0] + record["iterations"] and record["iterations"] >= 1
     assert any(e["kind"] == "field error level" for e in est.stats["windows"][0]["events"])
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
