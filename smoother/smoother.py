@@ -2264,14 +2264,15 @@ def adapts_field_level(sol: Solution, settings: SmootherSettings, accepted: bool
 def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -> tuple:
     """One EM step of the field error's level from an accepted answer, and the re-solve it may call for.
 
-    Returns (the re-solved answer, or None where the level stays or the re-solve is not kept; the level the
-    answer is at, nT; the record; the event line, or None).  `adapt_field_error` has the reasoning.
+    Returns (the re-solved answer, or None where the level stays or the re-solve is not kept; the record,
+    whose ``raised_to_nT`` is the new level when the answer is re-solved; the event line, or None).
+    `adapt_field_error` has the reasoning.
     """
     level0 = settings.field_error_nT
     step = field_error_level(sol)
     record = {"level_nT": level0, "em_step_nT": step}
     if step <= FIELD_LEVEL_TRIGGER * level0:
-        return None, level0, record, None
+        return None, record, None
     level = min(step, FIELD_LEVEL_MAX * level0)
     r = level / level0
     alt = resolve_with_priors(sol, {"prior_f0": r, "prior_f": r}, sigma)
@@ -2279,9 +2280,9 @@ def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -
     record.update(raised_to_nT=level, status=alt.status, iterations=alt.iterations, chi2_robust=alt_chi2,
                   solve_s=alt.solve_s)
     if alt.success and alt_chi2 <= settings.chi2_accept:
-        return alt, level, record, (f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step "
+        return alt, record, (f"field error's level raised from {level0:g} to {level:.3g} nT (one EM step "
                                     f"from the answer: {step:.3g} nT), re-solved: robust chi2/n {alt_chi2:.4g}")
-    return None, level0, record, f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}"
+    return None, record, f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}"
 
 
 def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) -> Found:
@@ -2300,7 +2301,7 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
     """
     if not adapts_field_level(found.solution, settings, found.accepted):
         return found
-    alt, _, record, event = raise_field_level(found.solution, settings, sigma)
+    alt, record, event = raise_field_level(found.solution, settings, sigma)
     events = list(found.stats.get("events", [])) + ([event] if event else [])
     stats = dict(found.stats, field_error_level=record, events=events,
                  solve_s=found.stats.get("solve_s", 0.0) + record.get("solve_s", 0.0))

@@ -490,17 +490,18 @@ def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: 
     """
     if not sm.adapts_field_level(sol, settings, r.accepted):
         return sol, r, settings
-    alt, level, record, event = sm.raise_field_level(sol, settings, sigma)
+    alt, record, event = sm.raise_field_level(sol, settings, sigma)
     r.record["field_error_level"] = dict(record, kept=alt is not None)
     if event is not None:
         r.record["events"].append({"t_s": w.start_s, "kind": "field error level",
                                    "detail": event + ("; kept for every window" if alt is not None else "")})
-    if alt is None:
-        return sol, r, settings
-    rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
-               iterations=r.record["iterations"] + alt.iterations)      # the window's work, the re-solve's too
-    return alt, _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec), \
-        dataclasses.replace(settings, field_error_nT=level)
+    if alt is not None:
+        # the window's work counts the re-solve's iterations too
+        rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
+                   iterations=r.record["iterations"] + alt.iterations)
+        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
+        sol, settings = alt, dataclasses.replace(settings, field_error_nT=record["raised_to_nT"])
+    return sol, r, settings
 
 
 def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float):
