@@ -1443,16 +1443,68 @@ def sqrt_information(cov: np.ndarray, rcond: float = 1e-9) -> np.ndarray:
 RATE_PROBE_STEP_S = 2.0
 
 
+#: Two stage fits of one span whose node attitudes differ by less than this RMS (deg) are one minimum: a
+#: start reaching a failed start's fit follows it (the repeated fits measured equal to four digits).
+REPEAT_RMS_DEG = 1.0
+
+
+class FailedFits:
+    """The stage fits of the starts that led nowhere, so that a start reaching one of them is dropped there.
+
+    A 12U arc (docs/design/smoother.md, "a search whose candidates are one
+    valley") had all nine starts (ten polished candidates 97-125 deg from the
+    truth, along one valley of the 2-min sub-arc) reach the same 240-s fit and
+    the same 1920-s one, each abandoned there after ~30 s of solves.
+    ``current`` collects the fits (node quaternions by span) of the start
+    under way; `fail` files them under a label.
+    """
+
+    def __init__(self):
+        self.failed: list[tuple[str, dict]] = []
+        self.current: dict = {}
+
+    def begin(self) -> None:
+        self.current = {}
+
+    def record(self, length_s: float, q_nodes: np.ndarray) -> None:
+        self.current[round(float(length_s), 3)] = np.array(q_nodes, float)
+
+    def fail(self, label: str) -> None:
+        self.failed.append((label, self.current))
+        self.current = {}
+
+    def repeats(self, length_s: float, q_nodes: np.ndarray) -> dict | None:
+        """The failed start whose fit of this span lies within `REPEAT_RMS_DEG` of ``q_nodes``, or None."""
+        for label, fits in self.failed:
+            q = fits.get(round(float(length_s), 3))
+            if q is None or q.shape != q_nodes.shape:
+                continue
+            rms = float(np.sqrt(np.mean(node_angles_deg(q, q_nodes) ** 2)))
+            if rms < REPEAT_RMS_DEG:
+                return {"start": label, "rms_deg": rms}
+        return None
+
+
+def node_angles_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Angles (deg) between two sets of node quaternions (N, 4), not necessarily of unit norm."""
+    return np.degrees(att.error_angle_rad(qa / np.linalg.norm(qa, axis=1, keepdims=True),
+                                          qb / np.linalg.norm(qb, axis=1, keepdims=True)))
+
+
 def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, start: "Initial",
                  t_start_s: float, covered_s: float, sigma: float, dipole: str,
-                 prior: Prior | None = None, progress=None, resolve=None) -> tuple[Solution, list[dict]]:
+                 prior: Prior | None = None, progress=None, resolve=None,
+                 failed: FailedFits | None = None) -> tuple[Solution, list[dict]]:
     """Solve on arcs growing from ``covered_s`` by doubling until the whole arc, each from the last.
 
     ``start`` holds the state at ``t_start_s`` (one node) and constant k, c, m.
     ``resolve``: settings -> settings, applied before the first stage that
     fits the random-walk model (`PanelsChoice`: ``panels = "auto"`` is
-    decided only when a stage needs it).  Returns the final solution and a
-    record per stage.
+    decided only when a stage needs it).  ``failed``: the fits of earlier
+    starts that led nowhere; this start's fits are recorded in it, and an
+    intermediate stage that reaches one of them is abandoned (its record's
+    ``repeats`` names the start).  Returns the final solution and a record
+    per stage.
     """
     stages = []
     L = max(covered_s, settings.shooting_interval_s)
@@ -1553,6 +1605,14 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         if progress is not None:
             progress(stages[-1])
         prev = sol
+        if failed is not None:
+            failed.record(L, sol.x_nodes[:, :4])
+            repeat = None if last else failed.repeats(L, sol.x_nodes[:, :4])
+            if repeat is not None:
+                # the same minimum as a start that led nowhere: from here it goes where that one went
+                stages[-1]["abandoned"] = True
+                stages[-1]["repeats"] = repeat
+                break
         # an intermediate stage only has to show a right basin (a model switch or the stage's iteration
         # limit can leave it short of the noise level); the final fit is judged by chi2_accept
         if chi2r > limit and not last:
@@ -1697,6 +1757,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     events, attempts = [], []
     chooser = PanelsChoice(arc, inertia, sd, events)
     white_fits: list = []        # (where from, node quaternions, robust chi2/n) of every whole-arc fit that was white
+    failed = FailedFits()
     best = None
     tried = 0
     second = None                # the attempt whose accepted fit asked for a second opinion
@@ -1727,8 +1788,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             cand = sd
         start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
         chooser.seed = sd
+        failed.begin()
         sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
-                                   dipole, progress=progress, resolve=chooser)
+                                   dipole, progress=progress, resolve=chooser, failed=failed)
         settings = chooser(settings) if chooser.record is not None else settings
         has = sol.layout.reading >= 0
         chi2r = sol.chi2_robust(sigma)
@@ -1754,8 +1816,18 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         if second is not None:
             break                # the second opinion is in, whatever it says
         if not whole:
-            events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
-                          f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
+            repeat = stages[-1].get("repeats")
+            if repeat is not None:
+                # the search's next candidates are worse fits of its sub-arc, most often along the same valley
+                # (the 12U arc of `FailedFits`: all ten): a new, longer search is the better bet
+                tried = len(sd.candidates)
+                events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: its fit is "
+                              f"{repeat['start']}'s, which led nowhere ({repeat['rms_deg']:.2g} deg RMS apart); "
+                              f"the search's other candidates skipped")
+            else:
+                events.append(f"seed candidate {attempt} abandoned at {stages[-1]['length_s']:.0f} s: robust "
+                              f"chi2/n = {chi2r:.3g} > {settings.chi2_accept:g}")
+            failed.fail(f"seed candidate {attempt}")
             continue
         if chi2r <= settings.chi2_accept and sol.success:
             frac = _weak_fraction(sol, arc) if attempt < settings.max_reseeds else 0.0
@@ -1772,6 +1844,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
             settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
         events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
+        failed.fail(f"seed candidate {attempt}")
     sol, chi2r, rank, best_stages = best
     accepted = chi2r <= settings.chi2_accept and not rank[0] and sol.success
     choice = None
@@ -1997,8 +2070,7 @@ def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
     for attempt, q, chi2r in white_fits:
         if q.shape != q_answer.shape:
             continue
-        ang = np.degrees(att.error_angle_rad(q / np.linalg.norm(q, axis=1, keepdims=True),
-                                             q_answer / np.linalg.norm(q_answer, axis=1, keepdims=True)))
+        ang = node_angles_deg(q, q_answer)
         rms = float(np.sqrt(np.mean(ang ** 2)))
         if rms > AMBIGUOUS_RMS_DEG and (far is None or rms > far["rms_deg"]):
             far = {"candidate": attempt, "rms_deg": rms, "max_deg": float(ang.max()),

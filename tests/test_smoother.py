@@ -417,6 +417,49 @@ def test_two_white_fits_far_apart_are_reported_as_an_ambiguous_answer():
     assert sm.distinct_white_fits([], q) is None
 
 
+def test_a_fit_that_repeats_a_failed_starts_is_known_by_its_node_attitudes():
+    """Within `REPEAT_RMS_DEG` of a failed start's fit of the same span (either quaternion sign) is a repeat;
+    1.5 deg away, another span, or no failed start, is not."""
+    rng = np.random.default_rng(8)
+    q = att.from_rotvec(rng.normal(size=(25, 3)))
+
+    def turned(deg):
+        axis = rng.normal(size=(25, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        return att.multiply(att.from_rotvec(np.radians(deg) * axis), q)
+
+    failed = sm.FailedFits()
+    failed.record(240.0, q)
+    assert failed.repeats(240.0, q) is None                  # the start under way has not failed
+    failed.fail("seed candidate 0")
+    hit = failed.repeats(240.0, -1.7 * turned(0.5))          # sign and norm do not matter
+    assert hit["start"] == "seed candidate 0" and hit["rms_deg"] == pytest.approx(0.5, abs=1e-6)
+    assert failed.repeats(240.0, turned(1.5)) is None
+    assert failed.repeats(480.0, q) is None
+    assert failed.repeats(240.0, q[:-1]) is None
+
+
+def test_a_start_that_reaches_a_failed_starts_fit_is_abandoned_there(short_case):
+    """The continuation from a start whose first stage lands on a failed start's fit stops after that stage;
+    the record names the start it repeats.  The first run, with nothing failed yet, goes to the end."""
+    case, arc, truth = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    settings = dataclasses.replace(SmootherSettings(), dipole="constant")
+    sigma, _ = sm.reading_sigma(arc)
+    x0 = np.concatenate([truth.q[0], truth.omega_body_rad_s[0]])
+    start = sm.Initial(x_nodes=x0[None], k=0.0431, c_knots=(0.0431 * truth.bias_nT[0])[None],
+                       m_knots=truth.dipole_Am2[0][None])
+    failed = sm.FailedFits()
+    args = (arc, inertia, settings, start, float(arc.t_s[0]), 120.0, sigma, "constant")
+    _, first = sm.continuation(*args, failed=failed)
+    assert [s["length_s"] for s in first] == [240.0, 480.0, pytest.approx(arc.t_s[-1] - arc.t_s[0])]
+    assert not any("repeats" in s or s.get("abandoned") for s in first)
+    failed.fail("seed candidate 0")
+    _, again = sm.continuation(*args, failed=failed)
+    assert len(again) == 1 and again[0]["abandoned"], again
+    assert again[0]["repeats"]["start"] == "seed candidate 0" and again[0]["repeats"]["rms_deg"] < 1e-6
+
+
 def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     """Only a converged rigid stage above its white-noise limit 1 + 4 sqrt(2/n) refutes the rigid model."""
     def stage(L, n, chi2, model="rigid", status="Solve_Succeeded"):
