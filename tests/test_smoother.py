@@ -621,6 +621,31 @@ def _global_convergence_draw(tmp_path, draw, sweep="global-convergence"):
 
 
 @pytest.mark.slow
+def test_a_search_whose_candidates_are_one_wrong_valley_is_done_again(tmp_path):
+    """The first hour of the 6-h 12U arc of docs/design/specs/long-12u-6h.toml (1.35 deg/s, a ±50 % dipole).
+
+    The DE search's ten polished candidates lie 97-125 deg from the truth along one valley of its 2-min
+    sub-arc; every start reached the same 240-s fit and was abandoned at 1920 s, and the arc was rejected
+    after nine starts.  Now the second start, reaching the first's 240-s fit, is dropped there and a longer
+    search finds the truth's basin.
+    """
+    from pathlib import Path
+
+    spec = Path(__file__).resolve().parents[1] / "docs" / "design" / "specs" / "long-12u-6h.toml"
+    simulate_spec(spec, tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    arc = arc.slice(arc.t_s[0], arc.t_s[0] + 3600.0)
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    repeats = [a["stages"][-1]["repeats"] for a in est.stats["attempts"] if "repeats" in a["stages"][-1]]
+    assert repeats and repeats[0]["start"] == "seed candidate 0", est.stats["events"]
+    assert len(est.stats["attempts"]) <= 4
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
+
+
+@pytest.mark.slow
 def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks(tmp_path):
     """Global-convergence draw 18 (|ω| 0.65 deg/s, 1 h, model-consistent): its 480-s rigid stage stalls.
 
