@@ -490,6 +490,7 @@ def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: 
     """
     if not sm.adapts_field_level(sol, settings, r.accepted):
         return sol, r, settings
+    t0 = time.perf_counter()
     alt, record, event = sm.raise_field_level(sol, settings, sigma)
     r.record["field_error_level"] = dict(record, kept=alt is not None)
     if event is not None:
@@ -501,6 +502,8 @@ def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: 
                    iterations=r.record["iterations"] + alt.iterations)
         r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
         sol, settings = alt, dataclasses.replace(settings, field_error_nT=record["raised_to_nT"])
+    # and its time: the EM step, the re-solve and the result from it
+    r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
     return sol, r, settings
 
 
