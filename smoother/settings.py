@@ -176,7 +176,8 @@ class EkfSettings:
 class WindowSettings:
     """Table ``[windows]``: the sliding-window smoother for long arcs."""
 
-    length_s: float = _f(3600.0, "window length, s", minimum=0.0, exclusive_minimum=True)
+    length_s: float = _f(5400.0, "window length, s (3600 and 5400 measured on eight long arcs: docs/design/windows.md)",
+                         minimum=0.0, exclusive_minimum=True)
     overlap_s: float = _f(600.0, "overlap of consecutive windows, s", minimum=0.0)
     max_gap_s: float = _f(600.0, "longest telemetry gap bridged by the dynamics; longer starts a new segment, s",
                           minimum=0.0, exclusive_minimum=True)
