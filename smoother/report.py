@@ -817,10 +817,14 @@ def _fig_windows(ctx: _Context) -> None:
     k_true = _float(ctx.case.truth.get("k")) if isinstance(ctx.case.truth, dict) else None
     if k_true:
         ax_k.axhline(k_true, color="black", ls="--", lw=1, label="true k")
-    accept = rows[0][0].params.get("stats", {}).get("chi2_accept") if rows[0][0].params else None
-    ax_c.axhline(accept or 10.0, color="0.3", ls=":", lw=1, label="acceptance limit")
+    # a window is accepted up to the case's chi2_accept (and re-seeded above it, or on a 3x jump)
+    ax_c.axhline(ctx.case.settings["smoother"].chi2_accept, color="0.3", ls=":", lw=1, label="acceptance limit")
     ax_c.set_ylabel("robust χ²/n")
     ax_c.set_yscale("log")
+    from matplotlib.ticker import FormatStrFormatter
+
+    for axis_fmt in (ax_c.yaxis.set_major_formatter, ax_c.yaxis.set_minor_formatter):
+        axis_fmt(FormatStrFormatter("%g"))                  # 0.9, 1, 2 rather than 9x10⁻¹, 10⁰, 2x10⁰
     ax_c.set_title("each window's robust chi-square per reading (bar over its span; black: not accepted)",
                    fontsize=9)
     ax_s.set_ylabel("windows' difference (deg)")
