@@ -2005,7 +2005,9 @@ def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: 
     RMS off, warned weakly determined only).  Turned by `TURNED_STARTS_DEG` about the body-frame field at the
     first node, where the readings cannot tell the starts apart, and solved by the same continuation with the
     answer's settings: on draw 12 the 90-deg start fitted better (robust chi2/n 0.9610 against 0.9626), 2.8 deg
-    from the truth with an honest sigma (NEES 1.7); the 180-deg start came back to the answer.  A turned fit
+    from the truth with an honest sigma (NEES 1.7); the 180-deg start came back to the answer (on another
+    machine state, 2026-12-21, the candidates led 10.3 deg off with a 7.7-deg sigma and the turned starts
+    stopped at IPOPT's iteration limit as white as the answer: the status said ambiguous).  A turned fit
     replaces the answer when it is of the same model (rigid or not, `is_rigid`), converged over the whole arc
     and fits better (lower robust chi-square), and the turns that follow start from it; every white one
     joins ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the ambiguity.  Like
