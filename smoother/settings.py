@@ -82,7 +82,8 @@ class SmootherSettings:
                                  "fast rotators under a disturbed field (docs/design/smoother.md, windows.md)")
     rigid_check: bool = _f(True, "after the solve, refit with the rigid model (constant bias, no process torque, "
                            "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
-                           "consistent with white noise (within 4 sqrt(2/n) of 1): the readings then hold "
+                           "consistent with white noise (within 4 sqrt(2/n) of 1) and Akaike's criterion (robust "
+                           "chi2 + 2 effective parameters) does not prefer the flexible fit: the readings then hold "
                            "nothing the random walks must explain")
     rigid_stage_s: float = _f(960.0, "continuation stages up to this length fit the rigid model; longer ones "
                               "go on with it while its fit stays white noise (robust chi2/n within 4 sqrt(2/n) of "

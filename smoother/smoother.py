@@ -1858,13 +1858,19 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"{refuted['limit']:.3g})")
     elif accepted and settings.rigid_check:
         sol, chi2r, choice = _rigid_check(sol, chi2r, arc, inertia, settings, sigma)
+        scores = (f"; score {choice['rigid_score']:.1f} against the flexible fit's {choice['flexible_score']:.1f}"
+                  if "rigid_score" in choice else "")
         if choice["chosen"] == "rigid" and "rigid_status" not in choice:
             events.append(f"rigid model throughout: the continuation's fit stayed white noise (robust chi2/n "
-                          f"{chi2r:.3g}, limit {choice['limit']:.3g}); the random walks were not needed")
+                          f"{chi2r:.3g}, limit {choice['limit']:.3g}){scores}; the random walks were not needed")
         elif choice["chosen"] == "rigid":
             events.append(f"rigid model kept: robust chi2/n {choice['rigid_chi2_robust']:.3g} is white noise "
                           f"(limit {choice['limit']:.3g}); the random-walk model gave "
-                          f"{choice['flexible_chi2_robust']:.3g}")
+                          f"{choice['flexible_chi2_robust']:.3g}{scores}")
+        elif "rigid_score" in choice:
+            events.append(f"the random walks kept: the rigid fit was white noise (robust chi2/n "
+                          f"{choice['rigid_chi2_robust']:.3g}) but the flexible one fits better for its freedom "
+                          f"(robust chi2/n {choice['flexible_chi2_robust']:.3g}){scores}")
     faces = None
     if accepted and (choice is None or choice["chosen"] != "rigid") and chooser.record is not None \
             and chooser.record["chosen"] == "walk":
@@ -2243,14 +2249,27 @@ def is_rigid(sol: Solution, settings: SmootherSettings, t1_s: float) -> bool:
 
 def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
                  sigma: float) -> tuple[Solution, float, dict]:
-    """Refit with the rigid model from ``sol``; keep it when its residuals are white noise.
+    """Refit with the rigid model from the flexible fit ``sol``; keep it when it passes two tests.
 
     The random walks of bias and dipole and the process torque cost accuracy
     when nothing in the readings needs them (measured on a model-consistent
     1-h arc: 0.057 deg RMS against 0.014 deg rigid).  The rigid fit is kept
-    when its robust chi2/n is within 4 sqrt(2/n) of 1 — a goodness-of-fit
-    test of the simpler model, not a contest of chi-squares, which the
-    flexible model always wins.
+    when (1) its robust chi2/n is within 4 sqrt(2/n) of 1 (a goodness-of-fit
+    test of the simpler model) and (2) it does not lose to the flexible fit by
+    `fit_score`, Akaike's criterion with the effective parameters, which charges
+    the walks for the freedom they use (a contest of chi-squares alone the
+    flexible model always wins).  (1) alone let a white rigid fit through that
+    the readings contradict: a 600-s point of the flare-sensitivity sweep (a
+    ±50 % dipole and the face currents) was kept rigid at robust chi2/n 0.992,
+    2.6-2.8 deg RMS off with a 0.2-0.35-deg sigma, where the walks fit 0.845 for
+    18 more effective parameters (scores 603 against 656), 0.46 deg off with a
+    0.80-deg sigma; on model-consistent 1-h arcs the rigid fit wins (3660
+    against 3767).
+
+    An arc whose continuation stayed rigid and white to the end (``sol`` rigid)
+    is kept without test (2): it has no flexible fit, and solving one from it
+    cost 25-40 s more per model-consistent 1-h arc on one thread (the
+    global-convergence sweep 3x slower, no answer changed).
     """
     limit = white_limit(int(np.sum(sol.layout.reading >= 0)))
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
@@ -2272,10 +2291,13 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     r_chi2 = rigid.chi2_robust(sigma)
     out.update(rigid_chi2_robust=r_chi2, rigid_status=rigid.status, rigid_iterations=rigid.iterations,
                rigid_solve_s=rigid.solve_s)
-    if rigid.success and r_chi2 <= limit:
-        out["chosen"] = "rigid"
-        return rigid, r_chi2, out
-    return sol, chi2r, out
+    if not (rigid.success and r_chi2 <= limit):
+        return sol, chi2r, out
+    out.update(rigid_score=fit_score(rigid, sigma), flexible_score=fit_score(sol, sigma))
+    if out["flexible_score"] < out["rigid_score"]:
+        return sol, chi2r, out
+    out["chosen"] = "rigid"
+    return rigid, r_chi2, out
 
 
 def reading_sigma(arc: Arc) -> tuple[float, str]:
