@@ -2269,7 +2269,7 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     An arc whose continuation stayed rigid and white to the end (``sol`` rigid)
     is kept without test (2): it has no flexible fit, and solving one from it
     cost 25-40 s more per model-consistent 1-h arc on one thread (the
-    global-convergence sweep 3x slower, no answer changed).
+    global-convergence sweep 3x slower, every rigid answer kept).
     """
     limit = white_limit(int(np.sum(sol.layout.reading >= 0)))
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}

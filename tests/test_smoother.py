@@ -609,20 +609,11 @@ def test_a_white_rigid_fit_the_random_walks_beat_by_their_score_is_not_kept(tmp_
     replicate 1): the rigid refit is white noise (robust chi2/n 0.992 under a limit of 1.23) and was kept,
     2.6-2.8 deg RMS off with a 0.2-0.35-deg sigma; the random walks fit 0.845 for ~18 more effective
     parameters, Akaike's score 603 against 656, 0.46 deg off with a 0.8-deg sigma."""
-    from pathlib import Path
-
     from smoother.pipeline import estimate
-    from smoother.simulator import simulate, write_case
-    from smoother.sweep import estimator_case, load_sweep, tasks
 
-    sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / "flare-sensitivity.toml"
-    task = [t for t in tasks(load_sweep(sweep_file)) if t.method == "smoother" and t.replicate == 1
-            and dict(t.values) == {"noise_sigma": 1.0, "arc_length_s": 600.0, "dipole_variation_fraction": 0.5}][0]
-    sim = simulate(task.spec)
-    sim.case = estimator_case(sim.case, task)
-    write_case(sim, tmp_path / "case")
-    case = load_case(tmp_path / "case" / "case.toml")
-    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    point = {"noise_sigma": 1.0, "arc_length_s": 600.0, "dipole_variation_fraction": 0.5}
+    case, arc, truth = _sweep_case(tmp_path, "flare-sensitivity", lambda t: t.method == "smoother"
+                                   and t.replicate == 1 and dict(t.values) == point)
     est = estimate(case, arc, "smoother")
     assert est.success, est.status
     choice = est.stats["model_choice"]
@@ -636,13 +627,18 @@ def test_a_white_rigid_fit_the_random_walks_beat_by_their_score_is_not_kept(tmp_
 
 def _global_convergence_draw(tmp_path, draw, sweep="global-convergence"):
     """Draw ``draw`` of cases/sweeps/<sweep>.toml, written as the sweep writes it: (case, arc, truth)."""
+    return _sweep_case(tmp_path, sweep, lambda t: t.draw == draw)
+
+
+def _sweep_case(tmp_path, sweep, pick):
+    """The first task of cases/sweeps/<sweep>.toml that ``pick`` accepts, written as the sweep writes it."""
     from pathlib import Path
 
     from smoother.simulator import simulate, write_case
     from smoother.sweep import estimator_case, load_sweep, tasks
 
     sweep_file = Path(__file__).resolve().parents[1] / "cases" / "sweeps" / f"{sweep}.toml"
-    task = [t for t in tasks(load_sweep(sweep_file)) if t.draw == draw][0]
+    task = next(t for t in tasks(load_sweep(sweep_file)) if pick(t))
     sim = simulate(task.spec)
     sim.case = estimator_case(sim.case, task)
     write_case(sim, tmp_path / "case")
