@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CaseError, SettingsError
+from .fileio import read_text
 from .settings import TABLES
 
 __all__ = [
@@ -70,16 +71,7 @@ _HEADER = re.compile(r"""^\s*\[\[?\s*([A-Za-z0-9_"'][A-Za-z0-9_\-."' ]*?)\s*\]\]
 def read_toml(path: str | Path, what: str = "case file") -> tuple[dict, str]:
     """Read a TOML file -> (data, text); a syntax error becomes a CaseError at its line."""
     path = Path(path)
-    if not path.exists():
-        raise CaseError(path, f"{what} not found")
-    if path.is_dir():
-        raise CaseError(path, f"{what} expected, found a folder")
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise CaseError(path, f"{what} is not UTF-8 text") from None
-    except OSError as exc:
-        raise CaseError(path, f"cannot read {what}: {exc.strerror or exc}") from None
+    text = read_text(path, what, f"{what} is not UTF-8 text")
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:

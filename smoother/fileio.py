@@ -71,6 +71,23 @@ class CsvRows:
         return [r[j] for r in self.rows]
 
 
+def read_text(path: Path, what: str, not_utf8: str) -> str:
+    """The text of a file (UTF-8, a byte-order mark dropped); `CaseError` when it is missing, a folder,
+    unreadable, or not UTF-8 (``not_utf8`` is then the message, at the line of the first bad byte)."""
+    if not path.exists():
+        raise CaseError(path, f"{what} not found")
+    if path.is_dir():
+        raise CaseError(path, f"{what} expected, found a folder")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise CaseError(path, f"cannot read {what}: {exc.strerror or exc}") from None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise CaseError(path, not_utf8, raw[: exc.start].count(b"\n") + 1) from None
+
+
 def read_csv_rows(path: str | Path, expected: list[str], what: str = "file",
                   exact: bool = False) -> CsvRows:
     """Read a header row and data rows; the header must start with the ``expected`` names.
@@ -81,19 +98,7 @@ def read_csv_rows(path: str | Path, expected: list[str], what: str = "file",
     between rows, or a row with fewer than ``len(expected)`` fields.
     """
     path = Path(path)
-    if not path.exists():
-        raise CaseError(path, f"{what} not found")
-    if path.is_dir():
-        raise CaseError(path, f"{what} expected, found a folder")
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise CaseError(path, f"cannot read {what}: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise CaseError(path, f"not UTF-8 text ({what} must be a plain CSV file)", line) from None
+    text = read_text(path, what, f"not UTF-8 text ({what} must be a plain CSV file)")
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     while lines and not lines[-1].strip():
         lines.pop()

@@ -998,16 +998,20 @@ def _fig_counts(ctx: _Context) -> None:
 
 # --------------------------------------------------------------------------- HTML
 
-def _fmt(x, prec: int = 3) -> str:
+def fmt_cell(x, prec: int = 3) -> str:
+    """An HTML table cell: "–" for None or a non-finite number, yes/no for a bool, a string escaped as it
+    is, a number to ``prec`` significant digits (the case report's and the sweep report's tables)."""
     if x is None:
         return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, str):
+        return html.escape(x)
     try:
         f = float(x)
     except (TypeError, ValueError):
         return html.escape(str(x))
-    if not np.isfinite(f):
-        return "–"
-    return f"{f:.{prec}g}"
+    return f"{f:.{prec}g}" if np.isfinite(f) else "–"
 
 
 def _vec(v, s=None, prec: int = 4) -> str:
@@ -1015,13 +1019,13 @@ def _vec(v, s=None, prec: int = 4) -> str:
         return "–"
     if isinstance(v, dict):
         if v.get("kind") == "series":
-            mean = ", ".join(_fmt(x, prec) for x in v["mean"])
-            lo = ", ".join(_fmt(x, 3) for x in v["min"])
-            hi = ", ".join(_fmt(x, 3) for x in v["max"])
+            mean = ", ".join(fmt_cell(x, prec) for x in v["mean"])
+            lo = ", ".join(fmt_cell(x, 3) for x in v["min"])
+            hi = ", ".join(fmt_cell(x, 3) for x in v["max"])
             return f"series of {v['n']}: mean ({mean}); range ({lo}) … ({hi})"
         return "series"
     sv = s if isinstance(s, list) else [None] * 3
-    return "(" + ", ".join(f"{_fmt(a, prec)} ± {_fmt(b, 2)}" for a, b in zip(v, sv)) + ")"
+    return "(" + ", ".join(f"{fmt_cell(a, prec)} ± {fmt_cell(b, 2)}" for a, b in zip(v, sv)) + ")"
 
 
 def _html(ctx: _Context, comp: dict) -> str:
@@ -1043,27 +1047,27 @@ def _html(ctx: _Context, comp: dict) -> str:
             status = f"<span class='err'>not trusted: {status}</span>"
         cells = [f"<b style='color:{_color(r.method)}'>{e(r.method)}</b><br><small>{e(s.get('source', ''))}</small>",
                  status,
-                 f"{_fmt(s.get('k'), 5)} ± {_fmt(s.get('sigma_k'), 2)}",
+                 f"{fmt_cell(s.get('k'), 5)} ± {fmt_cell(s.get('sigma_k'), 2)}",
                  _vec(s.get("bias_nT"), s.get("sigma_bias_nT"), 5),
                  _vec(s.get("dipole_Am2"), s.get("sigma_dipole_Am2"), 3),
-                 f"{_fmt(s.get('residual_rms'))} / {_fmt(s.get('residual_rms_nT'))}"
-                 + (f"<br><small>{_fmt(s.get('residual_rms_inliers'))} without the {s['n_residual_outliers']} "
+                 f"{fmt_cell(s.get('residual_rms'))} / {fmt_cell(s.get('residual_rms_nT'))}"
+                 + (f"<br><small>{fmt_cell(s.get('residual_rms_inliers'))} without the {s['n_residual_outliers']} "
                     f"beyond {OUTLIER_SIGMAS:g}σ</small>" if s.get("n_residual_outliers") else "")]
         if ctx.truth is not None:
             conv = s.get("convergence_s", None)
             conv_txt = "–" if "convergence_s" not in s else ("never" if conv is None else f"{conv:.0f} s")
-            cells += [f"{_fmt(s.get('att_err_rms_deg'))} / {_fmt(s.get('att_err_max_deg'))}",
-                      _fmt(s.get("rate_err_rms_deg_s")), conv_txt]
+            cells += [f"{fmt_cell(s.get('att_err_rms_deg'))} / {fmt_cell(s.get('att_err_max_deg'))}",
+                      fmt_cell(s.get("rate_err_rms_deg_s")), conv_txt]
         if ctx.counts is not None:
             cf = s.get("count_fit") or {}
             if "error" in cf:
                 cells.append(e(cf["error"]))
             elif cf:
-                cells.append(f"r = {_fmt(cf.get('correlation'))}, {_fmt(cf.get('offset_deg'), 2)} ± "
-                             f"{_fmt(cf.get('sigma_offset_deg'), 2)}")
+                cells.append(f"r = {fmt_cell(cf.get('correlation'))}, {fmt_cell(cf.get('offset_deg'), 2)} ± "
+                             f"{fmt_cell(cf.get('sigma_offset_deg'), 2)}")
             else:
                 cells.append("–")
-        cells.append(_fmt(s.get("wall_s")))
+        cells.append(fmt_cell(s.get("wall_s")))
         rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     table = ("<table><thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr></thead><tbody>"
              + "".join(rows) + "</tbody></table>")
@@ -1082,7 +1086,7 @@ def _html(ctx: _Context, comp: dict) -> str:
     truth_line = ""
     if ctx.truth is not None:
         truth_line = ("<p>Synthetic case: truth.csv is used for the errors only (no estimator reads it)"
-                      + (f"; true k = {_fmt(k_true, 4)}" if k_true else "") + ".</p>")
+                      + (f"; true k = {fmt_cell(k_true, 4)}" if k_true else "") + ".</p>")
     figs = []
     for name, title, caption, png in ctx.figures:
         b64 = base64.b64encode(png).decode("ascii")

@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import CaseError
 from .fileio import atomic_write
-from .report import METHOD_COLORS
+from .report import METHOD_COLORS, fmt_cell
 
 __all__ = ["make_sweep_report", "is_sweep_path", "read_results", "summarise", "SweepResults",
            "CONVERGED_DEG", "SUMMARY_METRICS"]
@@ -454,17 +454,6 @@ def _fig_max_cdf(page: _Page) -> None:
 
 # --------------------------------------------------------------------------- the page
 
-def _fmt(x, prec: int = 3) -> str:
-    if x is None:
-        return "–"
-    if isinstance(x, str):
-        return html.escape(x)
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    f = float(x)
-    return "–" if not math.isfinite(f) else f"{f:.{prec}g}"
-
-
 def _html(page: _Page, summary: list[dict]) -> str:
     e = html.escape
     res, man = page.res, page.res.manifest
@@ -481,7 +470,7 @@ def _html(page: _Page, summary: list[dict]) -> str:
                     f"<td>{len(ok) / n:.0%}</td>"
                     f"<td>{sum(bool(r.get('converged_1deg')) for r in rows) / n:.0%}</td>"
                     f"<td>{sum(r.get('outcome') in ('error', 'lost') for r in rows)}</td>"
-                    f"<td>{_fmt(q[1])} ({_fmt(q[0])} – {_fmt(q[2])})</td><td>{_fmt(w[1])}</td></tr>")
+                    f"<td>{fmt_cell(q[1])} ({fmt_cell(q[0])} – {fmt_cell(q[2])})</td><td>{fmt_cell(w[1])}</td></tr>")
     overall = ("<table><thead><tr><th>method</th><th>runs</th><th>accepted</th><th>converged (&lt; 1°)</th>"
                "<th>failed</th><th>att. error RMS, accepted: median (5–95 %) deg</th><th>median wall s</th></tr>"
                "</thead><tbody>" + "".join(head) + "</tbody></table>")
@@ -499,7 +488,7 @@ def _html(page: _Page, summary: list[dict]) -> str:
             elif c.endswith("_fraction"):
                 cells.append(f"{v:.0%}")
             else:
-                cells.append(_fmt(v))
+                cells.append(fmt_cell(v))
         body.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     table = ("<table><thead><tr>" + "".join(f"<th>{e(c)}</th>" for c in cols) + "</tr></thead><tbody>"
              + "".join(body) + "</tbody></table>")
@@ -512,7 +501,7 @@ def _html(page: _Page, summary: list[dict]) -> str:
         more = f"<p>… and {len(failures) - 50} more (see results.csv)</p>" if len(failures) > 50 else ""
         fail_html = f"<h2>Failed runs</h2><ul>{items}</ul>{more}"
     params = "".join(f"<li><code>{e(p['name'])}</code> ({e(p['section'])}): "
-                     + (e(', '.join(_fmt(v) if not isinstance(v, list) else str(v) for v in p['values']))
+                     + (e(', '.join(fmt_cell(v) if not isinstance(v, list) else str(v) for v in p['values']))
                         if p['section'] == 'grid' else e(p.get('distribution', '')))
                      + (f" {e(p['unit'])}" if p.get('unit') and p['unit'] != '1' else "") + "</li>"
                      for p in res.parameters)
@@ -541,7 +530,7 @@ code {{ background: #f6f6f6; padding: 0 3px; }}
 <p>{e(man.get('description', ''))}</p>
 <p>Base spec <code>{e(str(man.get('base')))}</code>; sweep seed {man.get('seed')}; {man.get('points')} grid points{draws},
 {man.get('seeds')} replicate(s) each; methods {', '.join(e(m) for m in methods)}; {len(res.rows)} of
-{man.get('runs')} runs in <code>results.csv</code>. Errors are counted from {_fmt(man.get('evaluate_after_s'))} s
+{man.get('runs')} runs in <code>results.csv</code>. Errors are counted from {fmt_cell(man.get('evaluate_after_s'))} s
 after each arc's start. Every grid value and method of one replicate sees the same true arc
 (common random numbers).</p>
 <h2>Swept</h2><ul>{params or '<li>nothing: replicates of the base only</li>'}</ul>

@@ -139,6 +139,13 @@ def test_toml_syntax_error_names_the_line(tmp_path):
     assert "TOML syntax error" in err.problem
 
 
+def test_case_file_not_utf8_names_the_line_of_the_bad_byte(tmp_path):
+    p = make_case(tmp_path)
+    p.write_bytes(CASE.replace('"test-case"', '"test-case"\n# caf\xe9').encode("latin-1"))
+    err = case_error(p)
+    assert err.line == 2 and "not UTF-8" in err.problem
+
+
 def test_missing_required_key(tmp_path):
     err = case_error(make_case(tmp_path, CASE.replace('name = "test-case"\n', "")))
     assert "missing required key 'name'" in err.problem
