@@ -92,7 +92,7 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
     Runs with the BLAS libraries on one thread (`BLAS_THREADS`): the answer
     then does not depend on the machine's core count, and it is faster.
     """
-    from .observability import assess
+    from .observability import assess, qualified_status
 
     with blas_limited():
         est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
@@ -101,6 +101,7 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
         est.stats["observability"] = obs
         if obs["warning"]:
             est.stats.setdefault("warnings", []).append(obs["warning"])
+        est.status = qualified_status(est.status, est.success, obs)
     return est
 
 

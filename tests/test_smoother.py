@@ -838,7 +838,7 @@ def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_b
 def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, monkeypatch):
     """200 s: the rotation about the field is barely determined (a 1-deg bound at 300 s in a quick study), and
     the tool says so; over 580 s it is pinned (0.04 deg at 600 s in the study) and no warning is given."""
-    from smoother.observability import assess
+    from smoother.observability import assess, qualified_status
 
     SHORT_SPAN = 200.0
 
@@ -860,6 +860,9 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, mon
     assert obs["warning"].endswith("a longer arc would pin them")
     assert obs["weak_axis_sigma_deg"]["median"] > 1.0
     assert obs["weak_axis_to_field_deg"] < 30.0          # the weak axis is the body field direction
+    status = qualified_status("Solve_Succeeded", True, obs)
+    assert status.startswith("Solve_Succeeded (weakly determined: median 1-sigma") and status.endswith("axis)")
+    assert qualified_status("Solve_Succeeded", False, obs) == "Solve_Succeeded"
     assert short.stats["k_offset_correlation_max"] > 0.99 and "correlated" in obs["warning"]   # 0.997 measured
     # past LONG_ARC_S the arc's length is not the reason: the warning says what the sigma then is
     from smoother import observability
@@ -871,6 +874,7 @@ def test_a_short_arc_is_called_weakly_observable_about_the_field(short_case, mon
     obs = assess(long_, sub)
     assert obs["verdict"] == "well determined" and obs["warning"] is None, obs
     assert obs["weak_axis_sigma_deg"]["median"] < 0.5
+    assert qualified_status("Solve_Succeeded", True, obs) == "Solve_Succeeded"
 
 
 def test_steps_and_slots_cover_every_reading_and_hermite_weights_are_exact_for_cubics():
