@@ -92,6 +92,9 @@ _TAIL_COLUMNS = (
     # the continuation stages restarted from the filter (`smoother.continuation`), re-seeded windows,
     # the process model of the answer
     "seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model",
+    # what the method saw of its own answer: the robust chi2/n its acceptance test read, and the fraction of
+    # readings above the observability verdict's limit about their weakest axis (`observability.assess`)
+    "chi2_robust", "weak_fraction",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -817,6 +820,8 @@ def run_task(task: Task) -> dict:
             row.update(outcome="ok" if est.success else "rejected", status=est.status,
                        residual_rms=est.residual_rms, iterations=est.stats.get("iterations"))
             row.update(_solver_columns(est.stats))
+            row.update(chi2_robust=est.stats.get("chi2_robust"),
+                       weak_fraction=(est.stats.get("observability") or {}).get("fraction_above_limit"))
             truth = read_truth(Path(tmp) / "truth.csv")
     except Exception as exc:  # a failed run is a row, never a crashed sweep
         row.update(outcome="error", error=_one_line(exc))

@@ -281,6 +281,7 @@ def test_a_sweep_on_a_dask_cluster_streams_its_rows_and_writes_the_page(tmp_path
     rows = ResultsTable.read(out / "results.csv")
     assert [r["noise_sigma"] for r in rows] == ["1.0", "2.0"]
     assert all(r["outcome"] in ("ok", "rejected") and r["status"] and float(r["wall_s"]) > 0 for r in rows)
+    assert all(0.0 <= float(r["weak_fraction"]) <= 1.0 for r in rows)      # the verdict of every method
     assert rows[0]["sim_seed"] == rows[1]["sim_seed"]
     for name in ("summary.csv", "sweep.html", "sweep.json", "sweep.toml", "fig_param_noise_sigma.png",
                  "fig_convergence.png", "fig_consistency.png", "fig_max_error_cdf.png"):
@@ -384,5 +385,5 @@ def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
     assert sweep._solver_columns(windows) == {"seed_s": 3.0, "solve_s": None, "attempts": None,
                                               "rescued_stages": 0, "reseeds": 2, "model": None}
     assert sweep._solver_columns({"iterations": 0}) == {}           # a filter: nothing to say
-    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-6:] == \
-        ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model"]
+    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-8:] == \
+        ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model", "chi2_robust", "weak_fraction"]
