@@ -2315,7 +2315,7 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Es
     status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
     amb = found.stats.get("ambiguity")
     if found.accepted and amb:
-        # not a confident answer: say so where a reader looks first (params.json's status, the AEM's comment)
+        # not a confident answer: say so where a reader looks first (params.json's status, the report's table)
         status += f" (ambiguous: another white fit {amb['rms_deg']:.3g} deg RMS away)"
     if not np.all(np.isfinite(sol.w_opt)):
         raise SmootherError(f"no usable solution: every start ended {status}; "
