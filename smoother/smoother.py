@@ -776,6 +776,25 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     return _SOLVERS[key]
 
 
+#: Largest allocation (bytes) glibc serves from its heap in a long run; larger ones get pages of their own.
+MMAP_THRESHOLD_BYTES = 128 * 1024
+
+
+def hold_heap_threshold() -> bool:
+    """Keep glibc's mmap threshold at its starting `MMAP_THRESHOLD_BYTES` for the rest of the process.
+
+    glibc raises the threshold each time a large block is freed (up to 32 MiB), after which the problems'
+    large work arrays come from the heap, whose freed pages a long run cannot hand back between windows of
+    its size; held, they are mapped and unmapped whole.  Returns whether it took (False off glibc).
+    """
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, MMAP_THRESHOLD_BYTES))     # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 def release_problems(keep=()) -> int:
     """Drop the built problems except those in ``keep`` and hand the freed memory back to the system.
 
@@ -1888,8 +1907,19 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                           f"the panels' {faces['panels_score']:.1f}; " + faces.get("why", "") + ")")
     if accepted and arc.duration_s >= LONG_ARC_S and settings.second_opinions:
         frac = _weak_fraction(sol, arc)
+        why = None
         if frac > WEAK_FRACTION:
-            sol, chi2r, best_attempt = _turned_opinions(sol, chi2r, best_attempt, best_from[1], frac, arc, inertia,
+            why = (f"the answer is weakly determined ({100 * frac:.0f} % of the readings above {WEAK_SIGMA_DEG:g} "
+                   f"deg about their weakest axis)")
+        elif failed.failed:
+            # starts that led nowhere show the arc has valleys a search's best candidates fall into; the start
+            # that got through is the first that did, not the best there is (varied-missions draw 17, a 3U at
+            # 0.64 deg/s: after two failed starts a new search's converged white and well determined 74 deg
+            # off, robust chi2/n 0.968; its start turned 180 deg about the field fitted at 0.940, 0.50 deg off)
+            why = (f"the answer came after {len(failed.failed)} start{'s' * (len(failed.failed) > 1)} that led "
+                   f"nowhere ({', '.join(label for label, _ in failed.failed)})")
+        if why is not None:
+            sol, chi2r, best_attempt = _turned_opinions(sol, chi2r, best_attempt, best_from[1], why, arc, inertia,
                                                         settings, sigma, dipole, progress, attempts, white_fits,
                                                         events)
     attempts[best_attempt]["answer"] = True
@@ -2001,10 +2031,11 @@ def turned_start(sol: Solution, arc: Arc, angle_deg: float) -> "Initial":
                    else np.zeros((1, 3)))
 
 
-def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: float, frac: float, arc: Arc,
+def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: float, why: str, arc: Arc,
                      inertia: dyn.Inertia, settings: SmootherSettings, sigma: float, dipole: str, progress,
                      attempts: list, white_fits: list, events: list) -> tuple[Solution, float, int]:
-    """Second opinions of a weakly determined answer from its own start turned about the field.
+    """Second opinions of a doubtful answer (``why``: weakly determined, or found after failed starts) from
+    its own start turned about the field.
 
     The starts that another DE candidate gives often fall into the answer's basin (the varied-missions
     sweep's draw 12, a 3U at 0.21 deg/s: every candidate was ~74 deg off the truth at t0, the answer 62.8 deg
@@ -2023,8 +2054,7 @@ def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: 
     and a flexible fit 75 deg off fits lower (0.920).  Returns the answer, its robust chi2/n and the index of
     its attempt.
     """
-    events.append(f"the answer is weakly determined ({100 * frac:.0f} % of the readings above {WEAK_SIGMA_DEG:g} "
-                  f"deg about their weakest axis): second opinions from its start turned "
+    events.append(f"{why}: second opinions from its start turned "
                   f"{'/'.join(f'{a:g}' for a in TURNED_STARTS_DEG)} deg about the field")
     n = int(np.sum(sol.layout.reading >= 0))
     t1 = float(arc.t_s[-1])

@@ -501,7 +501,7 @@ def _html(page: _Page, summary: list[dict]) -> str:
         more = f"<p>… and {len(failures) - 50} more (see results.csv)</p>" if len(failures) > 50 else ""
         fail_html = f"<h2>Failed runs</h2><ul>{items}</ul>{more}"
     params = "".join(f"<li><code>{e(p['name'])}</code> ({e(p['section'])}): "
-                     + (e(', '.join(fmt_cell(v) if not isinstance(v, list) else str(v) for v in p['values']))
+                     + (', '.join(fmt_cell(v) if not isinstance(v, list) else e(str(v)) for v in p['values'])
                         if p['section'] == 'grid' else e(p.get('distribution', '')))
                      + (f" {e(p['unit'])}" if p.get('unit') and p['unit'] != '1' else "") + "</li>"
                      for p in res.parameters)

@@ -547,6 +547,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     from tqdm import tqdm
 
     t_all = time.perf_counter()
+    sm.hold_heap_threshold()
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)

@@ -769,6 +769,28 @@ def test_a_weakly_determined_answer_gets_second_opinions_turned_about_the_field(
     assert any("do not single out this attitude" in w for w in est.stats["warnings"])
 
 
+@pytest.mark.slow
+def test_an_answer_found_after_failed_starts_gets_second_opinions_turned_about_the_field(tmp_path):
+    """Draw 17 of cases/sweeps/varied-missions.toml (3U at 0.64 deg/s, 2-count noise): the first start stops at
+    IPOPT's iteration limit, the second repeats its fit, and a new search's start converges white and well
+    determined 74 deg off (robust chi2/n 0.968), which 31444a3 accepted with a 0.62-deg sigma and a plain
+    status.  Found after failed starts, the answer gets its turned second opinions; on 2026-12-22 the start turned
+    180 deg fitted at 0.940 (the truth's own fit) and was the answer, 0.50 deg RMS off, flagged ambiguous by the
+    white fit it replaced.  Asserted: the opinions ran, and the result is within 2 deg of the truth or says
+    it is ambiguous, never a confident wrong answer."""
+    from smoother.pipeline import estimate
+
+    case, arc, truth = _global_convergence_draw(tmp_path, 17, sweep="varied-missions")
+    est = estimate(case, arc, "smoother")              # the BLAS on one thread, as the sweeps ran it
+    assert est.success, est.status
+    assert any("that led nowhere" in e and "second opinions" in e for e in est.stats["events"])
+    turned = [a for a in est.stats["attempts"] if str(a["candidate"]).startswith("turned")]
+    assert len(turned) == len(sm.TURNED_STARTS_DEG)
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    rms = np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2)))
+    assert rms < 2.0 or "ambiguous" in est.status, (rms, est.status)
+
+
 def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
     """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on
     numpy, renormalised each step."""
