@@ -68,7 +68,7 @@ def _progress_printer(stream=sys.stderr):
 #: by its thread count, so the rounding, and on an ill-conditioned arc the answer, followed the machine: a
 #: slow-rotating 6U of the varied missions ended 84 deg off with two threads and 90 deg off, another wrong
 #: basin, with one (the sweeps' workers run one, as Dask sets it).  One thread is also faster here, where
-#: CasADi evaluates the shooting intervals on the cores (`smoother.eval_threads`): the first 4 h of the
+#: CasADi evaluates the shooting intervals on the cores (`nlp.eval_threads`): the first 4 h of the
 #: 24-h case 44 s against 47 s, the 1-h arc 9.4 s either way (docs/design/smoother.md).
 BLAS_THREADS = 1
 

@@ -182,7 +182,7 @@ _POOL: dict = {}
 
 
 def in_threads(fn, z: np.ndarray) -> np.ndarray:
-    """``fn(z)`` of a batch z (P, ...) computed on row chunks in `smoother.eval_threads` threads.
+    """``fn(z)`` of a batch z (P, ...) computed on row chunks in `nlp.eval_threads` threads.
 
     Every member of a batch is independent (a propagation, its projection,
     its cost), so the chunks give the same numbers as one call, in the same
@@ -190,7 +190,7 @@ def in_threads(fn, z: np.ndarray) -> np.ndarray:
     release the GIL; measured on the DE search of a 120-s sub-arc (340
     members): one propagation 64 ms serial, 43 ms on two threads.
     """
-    from .smoother import eval_threads
+    from .nlp import eval_threads
 
     n = eval_threads()
     rows = len(z)

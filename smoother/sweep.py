@@ -979,7 +979,7 @@ def _run_dask(pending: list[Task], record, scheduler: str | None, workers: int |
     if scheduler is None:
         n = workers or _cores()
         # the HTTP server on a free port: a fixed one (8787) collides with another cluster on the machine
-        # each worker's NLP evaluations get its share of the cores (SMOOTHER_THREADS, smoother.smoother)
+        # each worker's NLP evaluations get its share of the cores (SMOOTHER_THREADS, smoother.nlp)
         threads = str(max(1, _cores() // n))
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR, env={"SMOOTHER_THREADS": threads})

@@ -10,11 +10,11 @@ before.  Per segment:
    DE seed, continuation, acceptance), then re-solved on the window grid; with
    ``panels = "auto"`` one process model is chosen for every window on the first
    window's readings (`_process_model`);
-2. each next window is warm-started from the last (`smoother.initial_from`;
+2. each next window is warm-started from the last (`nlp.initial_from`;
    its new span from the filter run on from the last window's end,
    `smoother.filter_track`, or in stages when that start fails) and carries the
    *filtered* arrival cost of the last at its start
-   (`smoother.arrival_prior`: the information of the readings before the
+   (`nlp.arrival_prior`: the information of the readings before the
    start only, so the overlap is not counted twice);
 3. a window whose solve fails, whose robust chi-square jumps, or whose start
    disagrees with the prediction (arrival-cost residual beyond its chi-square
@@ -53,6 +53,7 @@ from scipy.stats import chi2 as chi2_dist
 
 from . import attitude as att
 from . import dynamics as dyn
+from . import nlp
 from . import smoother as sm
 from .arc import Arc
 from .errors import SmootherError
@@ -151,7 +152,7 @@ class WindowResult:
     w_opt: np.ndarray = field(repr=False, default=None)
     p_val: np.ndarray = field(repr=False, default=None)
     k_ref: float = 1.0
-    model: sm.Model | None = None
+    model: nlp.Model | None = None
     solver_stats: dict = field(default_factory=dict)
 
 
@@ -203,10 +204,10 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
             model = None
             w_opt = p_val = None
             if "w_opt" in z.files:
-                model = sm.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
-                                 bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"],
-                                 normals=tuple(tuple(n) for n in meta["model"].get("normals", ())),
-                                 field_knots_s=z["field_knots"] if "field_knots" in z.files else np.zeros(0))
+                model = nlp.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
+                                  bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"],
+                                  normals=tuple(tuple(n) for n in meta["model"].get("normals", ())),
+                                  field_knots_s=z["field_knots"] if "field_knots" in z.files else np.zeros(0))
                 w_opt, p_val = z["w_opt"], z["p_val"]
             out.append(WindowResult(window=Window(**meta["window"]), accepted=meta["accepted"],
                                     record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],
@@ -221,31 +222,31 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
 
 # --------------------------------------------------------------------------- one window
 
-def _layout(sub: Arc, w: Window, settings: SmootherSettings) -> sm.Layout:
-    return sm.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s,
-                          t_stop_s=w.grid_stop_s)
+def _layout(sub: Arc, w: Window, settings: SmootherSettings) -> nlp.Layout:
+    return nlp.make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=w.start_s,
+                           t_stop_s=w.grid_stop_s)
 
 
-def _model(w: Window, settings: SmootherSettings, dipole: str) -> sm.Model:
-    return sm.make_model(settings, w.start_s, w.grid_stop_s, dipole)
+def _model(w: Window, settings: SmootherSettings, dipole: str) -> nlp.Model:
+    return nlp.make_model(settings, w.start_s, w.grid_stop_s, dipole)
 
 
 def rebuild_solution(r: WindowResult, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
-                     sigma: float) -> sm.Solution:
+                     sigma: float) -> nlp.Solution:
     """The `Solution` of a checkpointed window, recomputed exactly from its decision and parameter vectors."""
     w = r.window
     settings = dataclasses.replace(settings, max_step_s=r.record["max_step_s"])
     sub = arc.slice(w.start_s, w.stop_s)
     layout = _layout(sub, w, settings)
-    prob = sm.get_problem(inertia, layout, r.model, settings)
+    prob = nlp.get_problem(inertia, layout, r.model, settings)
     st = r.solver_stats
-    return sm._unpack(prob, np.asarray(r.w_opt), np.asarray(r.p_val), layout, r.model, r.k_ref, sigma,
-                      {"return_status": st["status"], "success": st["success"], "iter_count": st["iterations"]},
-                      st["solve_s"])
+    return nlp._unpack(prob, np.asarray(r.w_opt), np.asarray(r.p_val), layout, r.model, r.k_ref, sigma,
+                       {"return_status": st["status"], "success": st["success"], "iter_count": st["iterations"]},
+                       st["solve_s"])
 
 
-def _result(w: Window, sol: sm.Solution, sub: Arc, sigma: float, accepted: bool, record: dict) -> WindowResult:
-    est = sm.to_estimate(sol, sub, sigma, "smoother", {})
+def _result(w: Window, sol: nlp.Solution, sub: Arc, sigma: float, accepted: bool, record: dict) -> WindowResult:
+    est = nlp.to_estimate(sol, sub, sigma, "smoother", {})
     return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
@@ -260,7 +261,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     """A window with no usable predecessor: DE seed and continuation, then re-solved on the window grid.
 
     The re-solve starts from the continuation's answer on the same readings, so it is a warm solve
-    (`smoother.solve(..., warm=True)`: lifted residuals, the objective-change stop): 3 iterations
+    (`nlp.solve(..., warm=True)`: lifted residuals, the objective-change stop): 3 iterations
     instead of ~10 on the 24-h case's first window, 39 -> 34 s, the same answer to 1e-6 deg.
     ``found``: this window's `smoother.find_solution`, when already run (`_process_model`).
     """
@@ -268,16 +269,16 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     if found is None:
         found = sm.find_solution(sub, inertia, dataclasses.replace(settings, rigid_check=False), seed_settings,
                                  sigma, progress=progress, seed_result=seed_result)
-    settings = sm.with_step_for(settings, found.solution.x_nodes)
+    settings = nlp.with_step_for(settings, found.solution.x_nodes)
     layout = _layout(sub, w, settings)
     model = _model(w, settings, found.stats["dipole_model"])
-    init = sm.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
+    init = nlp.initial_from(found.solution, layout, model, sub, inertia, settings.max_step_s)
     # the search's continuation shapes are not needed again (a later re-seed builds what it needs): dropped
     # before the window's own problem is built, so the two are never held together.  Once per fresh start:
     # the trim that hands the memory back costs ~3 s (6 h in 128 s released after every window, 110 s without)
     found.solution.problem.strip()
-    sm.release_problems()
-    sol = sm.solve(sub, inertia, settings, model, init, sigma, layout=layout, warm=True)
+    nlp.release_problems()
+    sol = nlp.solve(sub, inertia, settings, model, init, sigma, layout=layout, warm=True)
     chi2r = sol.chi2_robust(sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
     info = {"seed_s": found.stats["seed"]["wall_s"], "seed_attempts": len(found.stats["attempts"]),
@@ -285,9 +286,9 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     return sol, chi2r, accepted, info
 
 
-def _arrival_chi2(sol: sm.Solution, prior: sm.Prior) -> tuple[float, int]:
+def _arrival_chi2(sol: nlp.Solution, prior: nlp.Prior) -> tuple[float, int]:
     """The arrival-cost residual ‖R (z0 − mean)‖² of a solved window and its degrees of freedom."""
-    A = sm._z0_map(sol, float(sol.layout.node_t_s[0]))
+    A = nlp._z0_map(sol, float(sol.layout.node_t_s[0]))
     z = A @ sol.w_opt
     r = prior.sqrt_info @ (z - prior.mean)
     return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
@@ -302,9 +303,9 @@ def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float
     return stops
 
 
-def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float | None, inertia, settings,
+def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: float | None, inertia, settings,
                  seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None,
-                 found=None) -> tuple[sm.Solution, WindowResult]:
+                 found=None) -> tuple[nlp.Solution, WindowResult]:
     """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch.
 
     ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
@@ -314,16 +315,16 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
     sub = arc.slice(w.start_s, w.stop_s)
     record = {"segment": w.segment, "window": w.index, "start_s": w.start_s, "stop_s": w.stop_s,
               "n_readings": sub.n, "events": []}
-    dipole = sm.choose_model(settings, w.stop_s - w.start_s)
+    dipole = nlp.choose_model(settings, w.stop_s - w.start_s)
     if prev is None:
         sol, chi2r, accepted, info = _from_scratch(sub, w, inertia, settings, seed_settings, sigma, progress,
                                                    seed_result=seed_result, found=found)
         record.update(start="DE seed", **info)
     else:
-        prior, _ = sm.arrival_prior(prev, w.start_s)
+        prior, _ = nlp.arrival_prior(prev, w.start_s)
         # never a longer step than the last window's: a rate wandering about a threshold would otherwise
         # change the problem's shape (a build, and a cached problem more) from window to window
-        settings = sm.with_step_for(dataclasses.replace(settings, max_step_s=min(
+        settings = nlp.with_step_for(dataclasses.replace(settings, max_step_s=min(
             settings.max_step_s, float(np.max(prev.layout.step_s)))), prev.x_nodes)
         record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
@@ -333,18 +334,18 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
             cur, stages = prev, []
             for stop in _stage_stops(float(prev.layout.node_t_s[-1]), w, extend_s):
                 part = arc.slice(w.start_s, stop)
-                lay = sm.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s,
-                                     t_start_s=w.start_s)
-                mod = sm.make_model(settings, w.start_s, float(part.t_s[-1]),
-                                    sm.stage_dipole(dipole, float(part.t_s[-1] - w.start_s), settings))
+                lay = nlp.make_layout(part.t_s, settings.shooting_interval_s, settings.max_step_s,
+                                      t_start_s=w.start_s)
+                mod = nlp.make_model(settings, w.start_s, float(part.t_s[-1]),
+                                     nlp.stage_dipole(dipole, float(part.t_s[-1] - w.start_s), settings))
                 st = dataclasses.replace(settings, max_iter=min(settings.stage_max_iter, settings.max_iter))
-                cur = sm.solve(part, inertia, st, mod, sm.initial_from(cur, lay, mod, arc, inertia,
+                cur = nlp.solve(part, inertia, st, mod, nlp.initial_from(cur, lay, mod, arc, inertia,
                                                                        settings.max_step_s),
                                sigma, prior=prior, layout=lay, warm=True)
                 stages.append({"stop_s": float(stop), "status": cur.status, "iterations": cur.iterations})
-            init = sm.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
-            return sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout,
-                            warm=True), stages
+            init = nlp.initial_from(cur, layout, model, arc, inertia, settings.max_step_s)
+            return nlp.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout,
+                             warm=True), stages
 
         def troubles(sol):
             chi2r = sol.chi2_robust(sigma)
@@ -363,8 +364,8 @@ def solve_window(arc: Arc, w: Window, prev: sm.Solution | None, prev_chi2: float
         track = sm.filter_track(prev, arc, w.stop_s, inertia, settings, sigma)
         record["filter_s"] = time.perf_counter() - t_f
         if track is not None:
-            init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s, track=track)
-            sol = sm.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout, warm=True)
+            init = nlp.initial_from(prev, layout, model, arc, inertia, settings.max_step_s, track=track)
+            sol = nlp.solve(sub, inertia, settings, model, init, sigma, prior=prior, layout=layout, warm=True)
             record["warm"], record["stages"] = "filter", []
             chi2r, a2, dof, trouble = troubles(sol)
             if trouble:
@@ -480,7 +481,7 @@ def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> Parameter
                            constant=False)
 
 
-def adapt_window_field_level(w: Window, sol: sm.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
+def adapt_window_field_level(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
                              sigma: float) -> tuple:
     """The field error's level of the whole run from its first window, as a single arc raises it
     (`smoother.adapt_field_error`): one EM step from the window's answer; above the trigger the window is
@@ -547,7 +548,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     from tqdm import tqdm
 
     t_all = time.perf_counter()
-    sm.hold_heap_threshold()
+    nlp.hold_heap_threshold()
     sigma, sigma_source = sm.reading_sigma(arc)
     windows = plan(arc.t_s, ws, settings.shooting_interval_s)
     key = inputs_hash(arc, inertia, settings, seed_settings, ws)
@@ -578,7 +579,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
     cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows = [], [], [], [], [], [], []
     last: WindowResult | None = None
-    prev_sol: sm.Solution | None = None
+    prev_sol: nlp.Solution | None = None
 
     emitted_to = -np.inf          # the stitched history holds the last accepted window's readings before this
 

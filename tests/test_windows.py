@@ -2,7 +2,7 @@
 
 The central check (issue: "a wrong arrival cost makes a moving-horizon
 estimator worse than a Kalman filter"): on a model-consistent arc, windows
-chained by `smoother.arrival_prior` end with exactly the batch solution of the
+chained by `nlp.arrival_prior` end with exactly the batch solution of the
 whole span (the last window holds all the information), and every earlier
 window differs from the batch solution by less than its own 1-sigma.
 """
@@ -18,6 +18,7 @@ import pytest
 
 from smoother import attitude as att
 from smoother import dynamics as dyn
+from smoother import nlp
 from smoother import smoother as sm
 from smoother import windows as wn
 from smoother.case import load_case
@@ -26,7 +27,7 @@ from smoother.pipeline import build_arc
 from smoother.settings import SeedSettings, SmootherSettings, WindowSettings
 from smoother.simulator import simulate_spec
 from smoother.telemetry import read_truth
-from test_smoother import SPEC, _truth_initial
+from test_nlp import SPEC, _truth_initial
 
 INTERVAL_S = 20.0
 
@@ -67,7 +68,7 @@ def test_sqrt_information_is_a_pseudo_inverse_factor():
     rng = np.random.default_rng(3)
     A = rng.normal(size=(14, 13)) * np.logspace(-6, 1, 14)[:, None]      # rank 13, wildly scaled
     cov = A @ A.T
-    R = sm.sqrt_information(cov)
+    R = nlp.sqrt_information(cov)
     assert R.shape == (14, 14) and np.sum(np.any(R != 0, axis=1)) == 13
     # on the range of cov, RᵀR inverts it
     x = A @ rng.normal(size=13)
@@ -77,25 +78,25 @@ def test_sqrt_information_is_a_pseudo_inverse_factor():
 def _chain(arc, truth, inertia, settings, ws):
     """Windows from a truth-initialised first window, each next one with the arrival cost; and the batch."""
     plan = wn.plan(arc.t_s, ws, INTERVAL_S)
-    settings = sm.with_step_for(settings, np.hstack([truth.q, truth.omega_body_rad_s]))
+    settings = nlp.with_step_for(settings, np.hstack([truth.q, truth.omega_body_rad_s]))
     results, prev = [], None
     for w in plan:
         sub = arc.slice(w.start_s, w.stop_s)
         layout, model = wn._layout(sub, w, settings), wn._model(w, settings, "constant")
         if prev is None:
-            sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
-                           layout=layout)
+            sol = nlp.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
+                            layout=layout)
         else:
-            prior, _ = sm.arrival_prior(prev, w.start_s)
-            init = sm.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
-            sol = sm.solve(sub, inertia, settings, model, init, 1.0, prior=prior, layout=layout)
+            prior, _ = nlp.arrival_prior(prev, w.start_s)
+            init = nlp.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
+            sol = nlp.solve(sub, inertia, settings, model, init, 1.0, prior=prior, layout=layout)
         assert sol.success, sol.status
         results.append(wn._result(w, sol, sub, 1.0, True, {}))
         prev = sol
-    layout = sm.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
-    model = sm.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
-    batch = sm.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
-    return results, sm.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
+    layout = nlp.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
+    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    batch = nlp.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    return results, nlp.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
 
 
 @pytest.mark.parametrize("panels", ["off", "on"], ids=["walk", "with-panel-faces"])
@@ -136,19 +137,19 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     the next window's new readings, and the next window's solve from it lands in a few iterations."""
     case, arc, truth = arc_20min
     inertia = dyn.Inertia(case.inertia_kg_m2)
-    settings = sm.with_step_for(SmootherSettings(dipole="constant", bias="constant", panels=panels),
-                                np.hstack([truth.q, truth.omega_body_rad_s]))
+    settings = nlp.with_step_for(SmootherSettings(dipole="constant", bias="constant", panels=panels),
+                                 np.hstack([truth.q, truth.omega_body_rad_s]))
     plan = wn.plan(arc.t_s, WindowSettings(length_s=600.0, overlap_s=300.0), INTERVAL_S)
     w0, w1 = plan[0], plan[1]
     sub = arc.slice(w0.start_s, w0.stop_s)
     layout, model = wn._layout(sub, w0, settings), wn._model(w0, settings, "constant")
-    sol = sm.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0, layout=layout)
+    sol = nlp.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0, layout=layout)
     track = sm.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0)
     t_e = sol.layout.node_t_s[-1]
     assert track.t_s[0] == pytest.approx(t_e) and track.t_s[-1] == pytest.approx(w1.stop_s)
     # it starts where the solution ends, with its covariance: within the solution's sigma there (after the
     # first update), and follows the truth within three of them (the faces are barely seen in 10 min: ~1 deg)
-    sig_end = np.sqrt(np.trace(sm.to_estimate(sol, sub, 1.0, "smoother", {}).cov_att_rad2[-1]))
+    sig_end = np.sqrt(np.trace(nlp.to_estimate(sol, sub, 1.0, "smoother", {}).cov_att_rad2[-1]))
     assert att.error_angle_rad(track.x[0, :4], sol.x_nodes[-1, :4]) < sig_end
     idx = np.searchsorted(truth.t_s, track.t_s - 1e-6)
     err = att.error_angle_rad(track.x[:, :4], truth.q[idx])
@@ -157,9 +158,9 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     assert np.max(bias_err) < 60.0, np.max(bias_err, axis=0)     # the filter lets it walk (5 nT/√s)
     sub1 = arc.slice(w1.start_s, w1.stop_s)
     lay1, mod1 = wn._layout(sub1, w1, settings), wn._model(w1, settings, "constant")
-    prior, _ = sm.arrival_prior(sol, w1.start_s)
-    init = sm.initial_from(sol, lay1, mod1, arc, inertia, settings.max_step_s, track=track)
-    sol1 = sm.solve(sub1, inertia, settings, mod1, init, 1.0, prior=prior, layout=lay1)
+    prior, _ = nlp.arrival_prior(sol, w1.start_s)
+    init = nlp.initial_from(sol, lay1, mod1, arc, inertia, settings.max_step_s, track=track)
+    sol1 = nlp.solve(sub1, inertia, settings, mod1, init, 1.0, prior=prior, layout=lay1)
     assert sol1.success and sol1.iterations <= 15, (sol1.status, sol1.iterations)
 
 
@@ -171,12 +172,12 @@ def test_a_smoothed_prior_would_be_overconfident(arc_20min):
     w = wn.plan(arc.t_s, ws, INTERVAL_S)[0]
     sub = arc.slice(w.start_s, w.stop_s)
     layout, model = wn._layout(sub, w, settings), wn._model(w, settings, "constant")
-    sol = sm.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
-                   1.0, layout=layout)
+    sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
+                    1.0, layout=layout)
     t_next = w.start_s + ws.length_s - ws.overlap_s
-    _, cov_f = sm.arrival_prior(sol, t_next)
-    A = sm._z0_map(sol, t_next)
-    cov_s = A @ sm.covariance(sol) @ A.T
+    _, cov_f = nlp.arrival_prior(sol, t_next)
+    A = nlp._z0_map(sol, t_next)
+    cov_s = A @ nlp.covariance(sol) @ A.T
     # k and the dipole: the filtered variance (readings before t_next only) exceeds the smoothed one
     assert cov_f[7, 7] > 2.0 * cov_s[7, 7]
     assert np.all(np.diag(cov_f)[11:] > np.diag(cov_s)[11:])

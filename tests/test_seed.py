@@ -1,0 +1,93 @@
+"""The DE seed (smoother.seed): distinct polished candidates, the batch propagation, threads and the
+compiled step giving the same states to the last bit.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+
+from smoother import attitude as att
+from smoother import dynamics as dyn
+
+from test_nlp import short_case  # noqa: F401  (a fixture)
+
+
+def test_polished_seed_candidates_in_one_minimum_count_once():
+    """Re-seeds must not be spent on candidates that polished into the same basin."""
+    from smoother.seed import _distinct_polished
+
+    base = np.array([0.3, -0.2, 0.1, 0.5, 0.2, -0.4, 0.0, 0.0, 0.0])
+    near = base + np.array([1e-3, 0, 0, 0.01, 0, 0, 0.05, 0, 0])          # 0.06 deg, 0.01 deg/s: the same
+    turned = base + np.array([0.2, 0, 0, 0, 0, 0, 0, 0, 0])               # ~11 deg off: another minimum
+    spun = base + np.array([0, 0, 0, 0.3, 0, 0, 0, 0, 0])                 # 0.3 deg/s off: another minimum
+    z, c = _distinct_polished(np.stack([base, near, turned, spun]), np.array([1.0, 1.1, 2.0, 3.0]))
+    assert np.allclose(c, [1.0, 2.0, 3.0])
+    assert np.allclose(z[1], turned) and np.allclose(z[2], spun)
+
+
+def test_the_seeds_batch_propagation_is_the_one_physics(short_case):
+    """`seed.propagate` (one CasADi call: the RK4 step accumulated and mapped) equals `dynamics.rk4_step` on
+    numpy, renormalised each step."""
+    from smoother import seed as sd
+
+    case, arc, truth = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    prop = sd.step_grid(arc.slice(arc.t_s[0], arc.t_s[0] + 60.0), 2.0)
+    rng = np.random.default_rng(3)
+    x0 = np.concatenate([att.from_rotvec(rng.normal(size=(5, 3))), np.radians(rng.normal(size=(5, 3)))], axis=1)
+    m = 0.05 * rng.normal(size=(5, 3))
+    tau = 1e-7 * rng.normal(size=(5, 3))
+    got = sd.propagate(x0, prop, m, inertia, tau)
+    x = x0.copy()
+    for s in range(len(prop.t_s) - 1):
+        x = dyn.rk4_step(x, prop.t_s[s + 1] - prop.t_s[s], m, prop.b_gcrf_nT[s], prop.b_gcrf_nT[s + 1],
+                         prop.r_gcrf_km[s], prop.r_gcrf_km[s + 1], tau, inertia)
+        x[:, :4] /= np.linalg.norm(x[:, :4], axis=1, keepdims=True)
+        assert np.allclose(got[s + 1], x, rtol=0, atol=1e-12)
+    # one state alone (the re-seeds' path) gives the same as inside a batch
+    assert np.allclose(sd.propagate(x0[2:3], prop, m[2:3], inertia, tau[2:3])[:, 0], got[:, 2], rtol=0, atol=1e-13)
+
+
+def test_the_seeds_cost_split_over_threads_is_the_same_to_the_last_bit(short_case, monkeypatch):
+    """The DE population's cost evaluated in chunks on threads (`seed.in_threads`) equals one call exactly,
+    for every thread count: the run is the same whether a sweep runs it on one thread or `smoother run` on
+    two (a matrix product over the batch, whose blocking depends on its size, broke this by 1e-13)."""
+    from smoother import seed as sd
+
+    case, arc, _ = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    sub = arc.slice(arc.t_s[0], arc.t_s[0] + 120.0)
+    prop = sd.step_grid(sub, 2.0)
+    rng = np.random.default_rng(4)
+    z = np.hstack([rng.uniform(-1.0, 1.0, (101, 6)), 0.02 * rng.normal(size=(101, 3))])
+    got = {}
+    for n in ("1", "2", "3"):
+        monkeypatch.setenv("SMOOTHER_THREADS", n)
+        got[n] = sd._residuals(z, sub, prop, inertia)
+    assert np.array_equal(got["1"], got["2"]) and np.array_equal(got["1"], got["3"])
+    # and the chunks are those of a candidate alone
+    assert np.array_equal(sd._residuals(z[57:58], sub, prop, inertia)[0], got["1"][57])
+
+
+def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_bit(short_case, monkeypatch):
+    """With a compiler at hand the search's RK4 step is compiled (`seed._step_function`); its states equal
+    CasADi's virtual machine's exactly, so the search takes the same path on a machine without gcc
+    (or with ``SMOOTHER_JIT=0``)."""
+    from smoother import seed as sd
+
+    case, arc, _ = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    prop = sd.step_grid(arc.slice(arc.t_s[0], arc.t_s[0] + 120.0), 2.0)
+    rng = np.random.default_rng(5)
+    x0 = np.concatenate([att.from_rotvec(rng.normal(size=(7, 3))), np.radians(3 * rng.normal(size=(7, 3)))], axis=1)
+    m = 0.05 * rng.normal(size=(7, 3))
+    got = {}
+    for jit in ("1", "0"):
+        monkeypatch.setenv("SMOOTHER_JIT", jit)
+        monkeypatch.setattr(sd, "_STEPS", {})
+        monkeypatch.setattr(sd, "_PROPAGATORS", {})
+        got[jit] = sd.propagate(x0, prop, m, inertia)
+        assert sd.step_compiled(inertia) == (jit == "1" and shutil.which("gcc") is not None)
+    assert np.array_equal(got["1"], got["0"])
