@@ -104,9 +104,9 @@ class SmootherSettings:
                             exclusive_minimum=True)
     second_opinions: bool = _f(True, "when an accepted answer of an arc of 20 min or more is weakly determined "
                                "(over 10 % of its readings with a 1-sigma above 1 deg about their weakest axis) "
-                               "or came after starts that led nowhere, solve the arc again from the answer's start turned 90, 180 and 270 deg about the "
-                               "body-frame field: a better fit replaces the answer, a white one far from it makes "
-                               "the status say ambiguous")
+                               "or came after starts that led nowhere, solve the arc again from the answer's start "
+                               "turned 90, 180 and 270 deg about the body-frame field: a better fit replaces the "
+                               "answer, a white one far from it makes the status say ambiguous")
     max_reseeds: int = _f(8, "re-seeds tried when a solve is not accepted (an abandoned candidate costs one "
                           "short stage)", minimum=0)
 
