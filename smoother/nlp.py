@@ -779,6 +779,19 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
 MMAP_THRESHOLD_BYTES = 128 * 1024
 
 
+def _glibc_call(name: str, *args) -> bool:
+    """Call glibc's allocator function ``name`` (``mallopt``, ``malloc_trim``); False when this is not glibc.
+
+    Off glibc the freed memory is reused by the process instead of handed back: nothing to do.
+    """
+    try:
+        import ctypes
+
+        return bool(getattr(ctypes.CDLL("libc.so.6"), name)(*args))
+    except (OSError, AttributeError):
+        return False
+
+
 def hold_heap_threshold() -> bool:
     """Keep glibc's mmap threshold at its starting `MMAP_THRESHOLD_BYTES` for the rest of the process.
 
@@ -786,12 +799,7 @@ def hold_heap_threshold() -> bool:
     large work arrays come from the heap, whose freed pages a long run cannot hand back between windows of
     its size; held, they are mapped and unmapped whole.  Returns whether it took (False off glibc).
     """
-    try:
-        import ctypes
-
-        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, MMAP_THRESHOLD_BYTES))     # M_MMAP_THRESHOLD
-    except (OSError, AttributeError):
-        return False
+    return _glibc_call("mallopt", -3, MMAP_THRESHOLD_BYTES)          # -3: M_MMAP_THRESHOLD
 
 
 def release_problems(keep=()) -> int:
@@ -810,12 +818,7 @@ def release_problems(keep=()) -> int:
     for key in drop:
         del _SOLVERS[key]
     gc.collect()
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):        # not glibc: the memory is reused by the process instead
-        pass
+    _glibc_call("malloc_trim", 0)
     return len(drop)
 
 

@@ -106,7 +106,8 @@ def qualified_status(status: str, success: bool, obs: dict) -> str:
     Not a confident answer, so it says so where a reader looks first (params.json's status, the report's
     table, the sweep tables; the AEM does not carry the status), as an ambiguous one does; the warning
     says why.  On the varied-missions sweep's 1U draw 1 (2026-12-22) the answer was 73 deg RMS off with
-    a 6.4-deg median sigma, its status a plain Solve_Succeeded.  Failed results, ambiguous ones and well-determined ones keep their status.
+    a 6.4-deg median sigma, its status a plain Solve_Succeeded.  Failed results, ambiguous ones and
+    well-determined ones keep their status.
     """
     if not success or obs.get("verdict") != "weakly determined" or "ambiguous" in status:
         return status
