@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -227,6 +228,47 @@ class Found:
     stats: dict
 
 
+class Answer(NamedTuple):
+    """A whole-arc fit standing as the answer: the solution, its robust chi2/n and the index of its attempt."""
+
+    solution: Solution
+    chi2_robust: float
+    attempt: int
+
+
+@dataclass
+class Search:
+    """One arc's search for its answer: what every start is solved against, and what the starts gave.
+
+    ``attempts``: a record per continuation run (the stats' ``attempts``); ``events``: the log lines;
+    ``white_fits``: (where from, node quaternions, robust chi2/n) of every whole-arc fit that was white
+    noise, for `distinct_white_fits`.
+    """
+
+    arc: Arc
+    inertia: dyn.Inertia
+    sigma: float
+    dipole: str
+    progress: object = None
+    attempts: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+    white_fits: list = field(default_factory=list)
+
+    def solve_from(self, settings: SmootherSettings, start: "Initial", covered_s: float,
+                   **kw) -> tuple[Solution, list[dict]]:
+        """`continuation` over the whole arc from ``start`` (its state at the arc's first reading)."""
+        return continuation(self.arc, self.inertia, settings, start, float(self.arc.t_s[0]), covered_s,
+                            self.sigma, self.dipole, progress=self.progress, **kw)
+
+    def record(self, candidate, sol: Solution, stages: list[dict], seed_rms: float = float("nan")) -> bool:
+        """File a continuation run as the next attempt; whether it reached the whole arc."""
+        whole = not stages[-1].get("abandoned", False)
+        self.attempts.append({"candidate": candidate, "seed_rms": seed_rms, "chi2": sol.chi2,
+                              "chi2_robust": sol.chi2_robust(self.sigma), "status": sol.status,
+                              "stages": stages, "whole_arc": whole})
+        return whole
+
+
 def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float,
                   progress=None, seed_result=None) -> Found:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
@@ -244,9 +286,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     dipole = choose_model(settings, arc.duration_s)
     sd = seed_result if seed_result is not None else seedmod.search(arc, inertia, seed_settings, progress=progress)
     seed_wall, seed_evals = sd.wall_s, sd.evaluations
-    events, attempts = [], []
+    search = Search(arc, inertia, sigma, dipole, progress)
+    events, attempts = search.events, search.attempts
     chooser = PanelsChoice(arc, inertia, sd, events)
-    white_fits: list = []        # (where from, node quaternions, robust chi2/n) of every whole-arc fit that was white
     failed = FailedFits()
     best = None
     tried = 0
@@ -279,17 +321,13 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
         chooser.seed = sd
         failed.begin()
-        sol, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), cand.covered_s, sigma,
-                                   dipole, progress=progress, resolve=chooser, failed=failed)
+        sol, stages = search.solve_from(settings, start, cand.covered_s, resolve=chooser, failed=failed)
         settings = chooser(settings) if chooser.record is not None else settings
-        has = sol.layout.reading >= 0
         chi2r = sol.chi2_robust(sigma)
-        whole = not stages[-1].get("abandoned", False)
-        attempts.append({"candidate": attempt, "seed_rms": cand.rms, "chi2": sol.chi2, "chi2_robust": chi2r,
-                         "status": sol.status, "stages": stages, "whole_arc": whole})
-        white = chi2r <= white_limit(int(np.sum(has)))
+        whole = search.record(attempt, sol, stages, cand.rms)
+        white = chi2r <= white_limit(int(np.sum(sol.layout.reading >= 0)))
         if whole and white:
-            white_fits.append((f"seed candidate {attempt}", sol.x_nodes[:, :4].copy(), chi2r))
+            search.white_fits.append((f"seed candidate {attempt}", sol.x_nodes[:, :4].copy(), chi2r))
         # only a solve over the whole arc can be the answer; an abandoned one is kept only as a last resort;
         # among converged fits one of the rigid model that is white noise comes first (the simpler model that
         # explains the readings, as in `_rigid_check`), then the lowest chi-square
@@ -347,7 +385,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"was not white noise (robust chi2/n {refuted['chi2_robust']:.3g} > "
                       f"{refuted['limit']:.3g})")
     elif accepted and settings.rigid_check:
-        sol, chi2r, choice = _rigid_check(sol, chi2r, arc, inertia, settings, sigma)
+        sol, chi2r, choice = _rigid_check(sol, chi2r, search, settings)
         scores = (f"; score {choice['rigid_score']:.1f} against the flexible fit's {choice['flexible_score']:.1f}"
                   if "rigid_score" in choice else "")
         if choice["chosen"] == "rigid" and "rigid_status" not in choice:
@@ -366,11 +404,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             and chooser.record["chosen"] == "walk":
         # the filter bank's likelihood chose the walk; the smoother's own fits decide (a slow 6U of a varied-missions
         # sweep: the walk fitted white 90 deg off, the faces 0.36 deg, where the bank preferred the walk by 16)
-        sol, chi2r, settings, faces = _faces_check(sol, chi2r, best_from, arc, inertia, settings, sigma, dipole,
-                                                   progress, attempts)
+        (sol, chi2r, best_attempt), settings, faces = _faces_check(Answer(sol, chi2r, best_attempt), best_from,
+                                                                   search, settings)
         if faces["chosen"] == "panels":
-            best_attempt = len(attempts) - 1
-            white_fits = []           # the walk's fits: another model's, not other answers of this one
+            search.white_fits = []    # the walk's fits: another model's, not other answers of this one
             events.append(f"process model by the smoother's fits: panels (robust chi2 + 2 effective parameters "
                           f"{faces['panels_score']:.1f} against the walk's {faces['walk_score']:.1f})")
         else:
@@ -390,9 +427,8 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             why = (f"the answer came after {len(failed.failed)} start{'s' * (len(failed.failed) > 1)} that led "
                    f"nowhere ({', '.join(label for label, _ in failed.failed)})")
         if why is not None:
-            sol, chi2r, best_attempt = _turned_opinions(sol, chi2r, best_attempt, best_from[1], why, arc, inertia,
-                                                        settings, sigma, dipole, progress, attempts, white_fits,
-                                                        events)
+            sol, chi2r, best_attempt = _turned_opinions(Answer(sol, chi2r, best_attempt), best_from[1], why,
+                                                        search, settings)
     attempts[best_attempt]["answer"] = True
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
@@ -406,7 +442,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record, "faces_check": faces,
         "panels": settings.panels,
     }
-    ambiguity = distinct_white_fits(white_fits, sol.x_nodes[:, :4]) if accepted else None
+    ambiguity = distinct_white_fits(search.white_fits, sol.x_nodes[:, :4]) if accepted else None
     if ambiguity is not None:
         stats["ambiguity"] = ambiguity
         stats.setdefault("warnings", []).append(
@@ -447,37 +483,36 @@ def fit_score(sol: Solution, sigma: float) -> float:
     return float(sol.chi2_robust(sigma) * sol.readings_residuals.size + 2.0 * effective_parameters(sol))
 
 
-def _faces_check(sol: Solution, chi2r: float, best_from: tuple, arc: Arc, inertia: dyn.Inertia,
-                 settings: SmootherSettings, sigma: float, dipole: str, progress, attempts: list):
+def _faces_check(answer: Answer, best_from: tuple, search: Search,
+                 settings: SmootherSettings) -> tuple[Answer, SmootherSettings, dict]:
     """Solve the arc again with the faces (``panels = "on"``) from the answer's seed; keep the better fit.
 
     Better by `fit_score` (Akaike's criterion with the effective parameters), among fits that converged
     over the whole arc within ``chi2_accept``.  The faces' continuation is recorded as one more attempt.
-    Returns the kept solution, its robust chi2/n, the settings it was made with and the record.
+    ``best_from``: the answer's (start, covered_s).  Returns the kept answer, the settings it was made with
+    and the record.
     The faces' continuation hands over from the rigid model at ``rigid_stage_s`` (``rigid_check`` off), so
     the alternative is a fit of the faces model, not a rigid fit that stayed white: the walk's rough dipole
     and a rigid fit are not the only choices (a flare-case variant whose only defect is the dipole's 50 %
     variation: walk 0.477 deg, the rigid fit the faces' continuation ended with 0.241, the faces model 0.183).
     """
     start, covered_s = best_from
+    sigma = search.sigma
     alt_settings = dataclasses.replace(settings, panels="on")
-    alt, stages = continuation(arc, inertia, dataclasses.replace(alt_settings, rigid_check=False), start,
-                               float(arc.t_s[0]), covered_s, sigma, dipole, progress=progress)
+    alt, stages = search.solve_from(dataclasses.replace(alt_settings, rigid_check=False), start, covered_s)
     alt_chi2 = alt.chi2_robust(sigma)
-    whole = not stages[-1].get("abandoned", False)
-    attempts.append({"candidate": "faces", "seed_rms": float("nan"), "chi2": alt.chi2, "chi2_robust": alt_chi2,
-                     "status": alt.status, "stages": stages, "whole_arc": whole})
-    record = {"walk_chi2_robust": chi2r, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
-              "walk_score": fit_score(sol, sigma), "chosen": "walk"}
+    whole = search.record("faces", alt, stages)
+    record = {"walk_chi2_robust": answer.chi2_robust, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
+              "walk_score": fit_score(answer.solution, sigma), "chosen": "walk"}
     if not (whole and alt.success and alt_chi2 <= settings.chi2_accept):
         record["panels_score"] = float("inf")
         record["why"] = f"the faces' fit ended {alt.status} at robust chi2/n {alt_chi2:.3g}"
-        return sol, chi2r, settings, record
+        return answer, settings, record
     record["panels_score"] = fit_score(alt, sigma)
     if record["panels_score"] < record["walk_score"]:
         record["chosen"] = "panels"
-        return alt, alt_chi2, alt_settings, record
-    return sol, chi2r, settings, record
+        return Answer(alt, alt_chi2, len(search.attempts) - 1), alt_settings, record
+    return answer, settings, record
 
 
 #: Turns (deg) about the body-frame field at the first node of the starts that give a weakly determined answer
@@ -502,9 +537,8 @@ def turned_start(sol: Solution, arc: Arc, angle_deg: float) -> "Initial":
                    else np.zeros((1, 3)))
 
 
-def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: float, why: str, arc: Arc,
-                     inertia: dyn.Inertia, settings: SmootherSettings, sigma: float, dipole: str, progress,
-                     attempts: list, white_fits: list, events: list) -> tuple[Solution, float, int]:
+def _turned_opinions(answer: Answer, covered_s: float, why: str, search: Search,
+                     settings: SmootherSettings) -> Answer:
     """Second opinions of a doubtful answer (``why``: weakly determined, or found after failed starts) from
     its own start turned about the field.
 
@@ -518,36 +552,33 @@ def _turned_opinions(sol: Solution, chi2r: float, best_attempt: int, covered_s: 
     stopped at IPOPT's iteration limit as white as the answer: the status said ambiguous).  A turned fit
     replaces the answer when it is of the same model (rigid or not, `is_rigid`), converged over the whole arc
     and fits better (lower robust chi-square), and the turns that follow start from it; every white one
-    joins ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the ambiguity.  Like
+    joins the search's ``white_fits`` (with the answer's own), so that `distinct_white_fits` reports the
+    ambiguity.  Like
     with like: on draw 20 (6U, 0.57 deg/s) a turned start ended rigid and white 1.90 deg off with a 0.29-deg
     sigma (NEES 55), where the faces model's answer is 0.957 deg off with an honest 1.9-deg sigma; on draw 37
     of the global-convergence sweep (0.26 deg/s) the answer is the rigid fit at the truth (robust chi2/n 0.942)
-    and a flexible fit 75 deg off fits lower (0.920).  Returns the answer, its robust chi2/n and the index of
-    its attempt.
+    and a flexible fit 75 deg off fits lower (0.920).  Returns the answer (the given one or a turned fit).
     """
-    events.append(f"{why}: second opinions from its start turned "
-                  f"{'/'.join(f'{a:g}' for a in TURNED_STARTS_DEG)} deg about the field")
+    search.events.append(f"{why}: second opinions from its start turned "
+                         f"{'/'.join(f'{a:g}' for a in TURNED_STARTS_DEG)} deg about the field")
+    sol = answer.solution
     n = int(np.sum(sol.layout.reading >= 0))
-    t1 = float(arc.t_s[-1])
-    if chi2r <= white_limit(n):
-        white_fits.append(("the answer's own start", sol.x_nodes[:, :4].copy(), chi2r))
+    t1 = float(search.arc.t_s[-1])
+    if answer.chi2_robust <= white_limit(n):
+        search.white_fits.append(("the answer's own start", sol.x_nodes[:, :4].copy(), answer.chi2_robust))
     for angle in TURNED_STARTS_DEG:
-        start = turned_start(sol, arc, angle)
-        alt, stages = continuation(arc, inertia, settings, start, float(arc.t_s[0]), covered_s, sigma, dipole,
-                                   progress=progress)
-        alt_chi2 = alt.chi2_robust(sigma)
-        whole = not stages[-1].get("abandoned", False)
+        alt, stages = search.solve_from(settings, turned_start(answer.solution, search.arc, angle), covered_s)
+        alt_chi2 = alt.chi2_robust(search.sigma)
+        whole = search.record(f"turned {angle:g}", alt, stages)
         label = f"the start turned {angle:g} deg about the field"
-        attempts.append({"candidate": f"turned {angle:g}", "seed_rms": float("nan"), "chi2": alt.chi2,
-                         "chi2_robust": alt_chi2, "status": alt.status, "stages": stages, "whole_arc": whole})
         if whole and alt_chi2 <= white_limit(n) and alt.x_nodes.shape == sol.x_nodes.shape:
-            white_fits.append((label, alt.x_nodes[:, :4].copy(), alt_chi2))
-        if whole and alt.success and alt_chi2 <= settings.chi2_accept and alt_chi2 < chi2r and \
-                is_rigid(alt, settings, t1) == is_rigid(sol, settings, t1):
-            events.append(f"the fit from {label} replaces the answer: robust chi2/n {alt_chi2:.4g} against "
-                          f"{chi2r:.4g}")
-            sol, chi2r, best_attempt = alt, alt_chi2, len(attempts) - 1
-    return sol, chi2r, best_attempt
+            search.white_fits.append((label, alt.x_nodes[:, :4].copy(), alt_chi2))
+        if whole and alt.success and alt_chi2 <= settings.chi2_accept and alt_chi2 < answer.chi2_robust and \
+                is_rigid(alt, settings, t1) == is_rigid(answer.solution, settings, t1):
+            search.events.append(f"the fit from {label} replaces the answer: robust chi2/n {alt_chi2:.4g} against "
+                                 f"{answer.chi2_robust:.4g}")
+            answer = Answer(alt, alt_chi2, len(search.attempts) - 1)
+    return answer
 
 
 def _weak_fraction(sol: Solution, arc: Arc) -> float:
@@ -749,8 +780,8 @@ def is_rigid(sol: Solution, settings: SmootherSettings, t1_s: float) -> bool:
                 or (sol.model.dipole == "linear" and len(sol.model.dipole_knots_s) > n_rigid))
 
 
-def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
-                 sigma: float) -> tuple[Solution, float, dict]:
+def _rigid_check(sol: Solution, chi2r: float, search: Search,
+                 settings: SmootherSettings) -> tuple[Solution, float, dict]:
     """Refit with the rigid model from the flexible fit ``sol``; keep it when it passes two tests.
 
     The random walks of bias and dipole and the process torque cost accuracy
@@ -771,8 +802,10 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     An arc whose continuation stayed rigid and white to the end (``sol`` rigid)
     is kept without test (2): it has no flexible fit, and solving one from it
     cost 25-40 s more per model-consistent 1-h arc on one thread (the
-    global-convergence sweep 3x slower, every rigid answer kept).
+    global-convergence sweep 3x slower, every rigid answer kept).  Returns the kept solution, its robust
+    chi2/n and the record.
     """
+    arc, sigma = search.arc, search.sigma
     limit = white_limit(int(np.sum(sol.layout.reading >= 0)))
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
     rs = rigid_settings(settings)
@@ -785,11 +818,11 @@ def _rigid_check(sol: Solution, chi2r: float, arc: Arc, inertia: dyn.Inertia, se
     if dipole == "linear" and (t1 - t0) < 2 * rs.dipole_knot_s:
         dipole = "constant"
     model = make_model(rs, t0, t1, dipole)
-    init = initial_from(sol, sol.layout, model, arc, inertia, settings.max_step_s)
+    init = initial_from(sol, sol.layout, model, arc, search.inertia, settings.max_step_s)
     # a rigid model that fits converges from the flexible solution in ~10 iterations; one that does not
     # only needs to be seen not to fit
     rs_short = dataclasses.replace(rs, max_iter=min(30, rs.max_iter))
-    rigid = solve(arc, inertia, rs_short, model, init, sigma, layout=sol.layout)
+    rigid = solve(arc, search.inertia, rs_short, model, init, sigma, layout=sol.layout)
     r_chi2 = rigid.chi2_robust(sigma)
     out.update(rigid_chi2_robust=r_chi2, rigid_status=rigid.status, rigid_iterations=rigid.iterations,
                rigid_solve_s=rigid.solve_s)
