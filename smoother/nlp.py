@@ -1219,6 +1219,78 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     return out_att, out_w
 
 
+def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Readings' values on a regular time grid, one channel per sensor axis: (3, G, ...) sums, (3, G) counts,
+    and the grid step (the closest spacing of two readings, at least a tenth of the median one)."""
+    u = np.unique(t_s)
+    gaps = np.diff(u)
+    dt = float(max(gaps.min(), 0.1 * np.median(gaps))) if len(gaps) else 1.0
+    g = np.round((t_s - t_s[0]) / dt).astype(int)
+    n = int(g.max()) + 1
+    out = np.zeros((3, n) + values.shape[1:])
+    count = np.zeros((3, n))
+    np.add.at(out, (axis, g), values)
+    np.add.at(count, (axis, g), 1.0)
+    return out, count, dt
+
+
+def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndarray,
+                    bandwidth_s: float) -> np.ndarray:
+    """I + Bᵀ (Ω̂ − I) B of readings at ``t_s`` on sensor ``axis`` with normalised residuals ``e`` and rows B.
+
+    Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`_axis_series`), a, b their axes,
+    γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes, w the Bartlett weight
+    1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  Computed by FFT correlations on the grid,
+    O(G log G) per column instead of the pairs' O(N L).
+    """
+    from scipy.signal import fftconvolve
+
+    E, count, dt = _axis_series(t_s, axis, e)
+    Bg, _, _ = _axis_series(t_s, axis, B)
+    n, r = E.shape[1], B.shape[1]
+    L = int(min(round(bandwidth_s / dt), n - 1))
+    weight = 1.0 - np.abs(np.arange(-L, L + 1)) / (L + 1.0)
+    M = np.eye(r)
+    for a in range(3):
+        for b in range(3):
+            # γ_ab(ℓ) = Σ_t E_a(t) E_b(t+ℓ) / (pairs at that lag), ℓ = -L..L
+            num = fftconvolve(E[a][::-1], E[b])[n - 1 - L:n + L]
+            pairs = np.round(fftconvolve(count[a][::-1], count[b])[n - 1 - L:n + L])
+            gamma = np.where(pairs > 0, num / np.maximum(pairs, 1.0), 0.0) * weight
+            if a == b:
+                gamma[L] -= 1.0                                     # Ω̂ - I
+            if not np.any(gamma):
+                continue
+            OB = fftconvolve(Bg[b], gamma[::-1, None], axes=0)[L:L + n]     # (Ω̂ B)_a(t) = Σ_ℓ γ_ab(ℓ) B_b(t+ℓ)
+            M += Bg[a].T @ OB
+    return 0.5 * (M + M.T)
+
+
+def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float) -> tuple[np.ndarray, float]:
+    """The covariance root widened for serially correlated residuals (Newey & West 1987), and its widest factor.
+
+    The model's covariance (`covariance_root`) takes the readings' errors for white noise.  What the model
+    misses (a dipole that varies between its knots, a bias that drifts where the model holds it constant)
+    leaves residuals correlated over seconds to minutes, and the same readings then tell less than it says.
+    The sandwich covariance S (Bᵀ Ω̂ B + Bₚᵀ Bₚ) Sᵀ, with B = J S the readings' rows (Bᵀ B + Bₚᵀ Bₚ = I,
+    the priors' rows Bₚ unchanged), is S (I + Bᵀ (Ω̂ − I) B) Sᵀ, Ω̂ the residuals' auto- and cross-axis
+    covariances up to ``bandwidth_s`` (`sandwich_middle`).  Its eigenvalues below one are raised to one:
+    the sandwich only widens (residuals a little below the noise, or a sampling wobble of Ω̂, never make
+    the answer surer than the model).  White residuals leave the covariance as it is (model-consistent
+    1-h arcs: largest factor 1.0001 at 100 s); docs/design/smoother.md has the measurements.
+    Returns (S', the largest variance factor).
+    """
+    root = covariance_root(sol)
+    lin = linearisation(sol)
+    rows = np.flatnonzero(sol.layout.reading.ravel() >= 0)
+    idx = sol.layout.reading.ravel()[rows]
+    B = np.asarray(lin["J"][rows] @ root)
+    M = sandwich_middle(arc.t_s[idx], arc.axis[idx], np.asarray(lin["E"])[rows], B, bandwidth_s)
+    mu, V = np.linalg.eigh(M)
+    mu = np.maximum(mu, 1.0)
+    return root @ (V * np.sqrt(mu)), float(mu.max())
+
+
 def propagate_nodes(x_start: np.ndarray, t_start_s: float, node_t_s: np.ndarray, arc: Arc, m_body_Am2: np.ndarray,
                     inertia: dyn.Inertia, max_step_s: float) -> np.ndarray:
     """States at ``node_t_s`` by RK4 from ``x_start`` at ``t_start_s`` (initial guesses of new nodes)."""
@@ -1511,13 +1583,20 @@ def _dipole_with_faces(sol: Solution, root: np.ndarray, arc: Arc, t_s: np.ndarra
     return ParameterSeries(t_s=np.asarray(t_s, float), value=value, sigma=sig, constant=False), faces
 
 
-def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict) -> Estimate:
+def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict,
+                correlation_s: float = 0.0) -> Estimate:
     """Turn a solution into an `Estimate` at every reading of the arc, with covariances.
 
     Every covariance is taken from the square root's rows (cov[I, J] = root[I] root[J]ᵀ): the
-    dense n_w x n_w matrix is never formed (200 MB and ~0.7 s on a 1-h window).
+    dense n_w x n_w matrix is never formed (200 MB and ~0.7 s on a 1-h window).  ``correlation_s`` > 0:
+    the root widened for the residuals' correlations up to that lag (`correlated_residuals_root`;
+    ``stats["covariance_widening"]`` its largest variance factor).
     """
     root = covariance_root(sol)
+    stats = dict(stats)
+    if correlation_s > 0:
+        root, widest = correlated_residuals_root(sol, arc, correlation_s)
+        stats["covariance_widening"] = {"bandwidth_s": correlation_s, "largest_variance_factor": widest}
 
     def var(rows):                              # the variances of the unknowns ``rows``
         return np.sum(root[rows] ** 2, axis=-1)
@@ -1543,7 +1622,6 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict)
     g_k = -sol.c_knots.reshape(-1) * kref / sol.k ** 2                      # (3 nc,) in the order of ic
     sig_b = np.sqrt(np.sum((g_c * root[ic] + g_k[:, None] * root[ik][None, :]) ** 2, axis=1)).reshape(nc, 3)
     bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
-    stats = dict(stats)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
     sd_k, sd_c = np.sqrt(max(var(ik), 1e-300)), np.sqrt(np.maximum(var(ic), 1e-300))
     stats["k_offset_correlation_max"] = float(np.max(np.abs(root[ic] @ root[ik]) / (sd_k * sd_c)))

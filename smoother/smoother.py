@@ -844,8 +844,9 @@ def reading_sigma(arc: Arc) -> tuple[float, str]:
     return noise_sigma_from_data(arc), "estimated from the data's fourth differences"
 
 
-def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Estimate:
-    """The `Estimate` of a found solution, with its trust status and post-fit noise level."""
+def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", correlation_s: float = 0.0) -> Estimate:
+    """The `Estimate` of a found solution, with its trust status and post-fit noise level; ``correlation_s``
+    the ``residual_correlation_s`` of its covariances (`nlp.to_estimate`)."""
     sol = found.solution
     status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
     amb = found.stats.get("ambiguity")
@@ -855,7 +856,7 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother") -> Es
     if not np.all(np.isfinite(sol.w_opt)):
         raise SmootherError(f"no usable solution: every start ended {status}; "
                             + "; ".join(found.stats.get("events", [])[-2:]))
-    est = to_estimate(sol, arc, sigma, method, dict(found.stats))
+    est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s)
     est.success = bool(found.accepted and sol.success)
     est.status = status
     est.stats["sigma_post_fit"] = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
@@ -953,7 +954,7 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
     found = adapt_field_error(found, settings, sigma)
-    est = finish(found, arc, sigma)
+    est = finish(found, arc, sigma, correlation_s=settings.residual_correlation_s)
     est.stats["sigma_meas_source"] = source
     est.stats["wall_s"] = time.perf_counter() - t_all
     return est

@@ -16,6 +16,7 @@ from smoother import dynamics as dyn
 from smoother import nlp
 from smoother.case import load_case
 from smoother.errors import SettingsError
+from smoother.evaluate import errors
 from smoother.pipeline import build_arc
 from smoother.settings import SmootherSettings
 from smoother.simulator import simulate_spec
@@ -529,3 +530,64 @@ def test_a_fit_with_invalid_numbers_is_the_worst_not_one_that_passes_every_limit
     assert nlp.robust_chi2(np.array([0.5, np.nan, 1.0]), 1.0) == float("inf")
     assert nlp.robust_chi2(np.array([0.5, np.inf]), 1.0) == float("inf")
     assert nlp.robust_chi2(np.array([1.0, -1.0, 100.0]), 1.0) == pytest.approx((1 + 1 + 25) / 3)
+
+
+def test_the_sandwich_middle_is_the_sum_over_reading_pairs():
+    """`sandwich_middle`'s FFT correlations on the time grid give I + Bᵀ(Ω̂ − I)B of the definition, summed
+    pair by pair: round-robin readings with a gap, a stretch of three axes at once, correlated residuals."""
+    rng = np.random.default_rng(3)
+    t = np.r_[np.arange(0.0, 120.0), np.arange(150.0, 200.0), np.repeat(np.arange(200.0, 230.0), 3)]
+    axis = np.r_[np.arange(170) % 3, np.tile([0, 1, 2], 30)]
+    e = np.convolve(rng.normal(size=len(t) + 9), np.ones(10) / np.sqrt(10.0), mode="valid")   # MA(9)
+    B = rng.normal(size=(len(t), 4)) * 0.1
+    L = 12
+    g = np.round(t - t[0]).astype(int)
+    lag = g[None, :] - g[:, None]
+    gamma = {}
+    for a in range(3):
+        for b in range(3):
+            for ell in range(-L, L + 1):
+                pairs = (axis[:, None] == a) & (axis[None, :] == b) & (lag == ell)
+                gamma[a, b, ell] = e @ pairs @ e / pairs.sum() if pairs.any() else 0.0
+    omega = np.zeros((len(t), len(t)))
+    for i in range(len(t)):
+        for j in range(len(t)):
+            if abs(lag[i, j]) <= L:
+                omega[i, j] = (1.0 - abs(lag[i, j]) / (L + 1.0)) * gamma[axis[i], axis[j], lag[i, j]]
+    expected = np.eye(4) + B.T @ (omega - np.eye(len(t))) @ B
+    np.testing.assert_allclose(nlp.sandwich_middle(t, axis, e, B, float(L)), expected, atol=1e-10)
+
+
+def test_correlated_residuals_widen_the_covariance_where_the_model_misses_a_drifting_bias(tmp_path):
+    """A constant-bias fit of readings whose bias drifts (100 nT in sinusoids of 5-15 min) leaves residuals
+    correlated over minutes: the sandwich widens the attitude sigma toward the errors the fit makes (NEES
+    nearer 3); on the model-consistent arc it leaves it as it is."""
+    consistent = SPEC.format(duration=601.0)                  # readings 0..600 s: nodes on truth rows
+    drifting = consistent.replace(
+        "[bias_drift]\nenabled = false",
+        "[bias_drift]\nenabled = true\nmodel = \"sinusoids\"\namplitude_nT = 100.0\nn_terms = 3\n"
+        "period_min_s = 300.0\nperiod_max_s = 900.0\nthermal_nT = 0.0")
+    assert drifting != consistent
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, field_error_nT=0.0)
+    figures = {}
+    for name, spec in {"consistent": consistent, "drifting": drifting}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "spec.toml").write_text(spec)
+        simulate_spec(tmp_path / name / "spec.toml", tmp_path / name / "case")
+        case = load_case(tmp_path / name / "case" / "case.toml")
+        arc, truth = build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
+        layout = _layout(arc, truth, settings)
+        model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+        sol = nlp.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
+                        _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+        assert sol.success, sol.status
+        nees = {}
+        for bandwidth in (0.0, 100.0):
+            est = nlp.to_estimate(sol, arc, 1.0, "smoother", {}, bandwidth)
+            nees[bandwidth] = errors(est, truth).nees_mean
+        figures[name] = (nees, est.stats["covariance_widening"]["largest_variance_factor"])
+    print(figures)
+    (nees_c, widest_c), (nees_d, widest_d) = figures["consistent"], figures["drifting"]
+    assert widest_c < 1.1 and nees_c[100.0] == pytest.approx(nees_c[0.0], rel=0.05)
+    assert widest_d > 3.0
+    assert nees_d[0.0] > 6.0 and abs(np.log(nees_d[100.0] / 3.0)) < 0.5 * abs(np.log(nees_d[0.0] / 3.0))
