@@ -1229,8 +1229,11 @@ def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray) -> tuple
     n = int(g.max()) + 1
     out = np.zeros((3, n) + values.shape[1:])
     count = np.zeros((3, n))
-    np.add.at(out, (axis, g), values)
     np.add.at(count, (axis, g), 1.0)
+    if count.max() <= 1.0:
+        out[axis, g] = values
+    else:                                       # readings closer than the grid step: their sums
+        np.add.at(out, (axis, g), values)
     return out, count, dt
 
 
@@ -1240,29 +1243,40 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
 
     Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`_axis_series`), a, b their axes,
     γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes, w the Bartlett weight
-    1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  Computed by FFT correlations on the grid,
-    O(G log G) per column instead of the pairs' O(N L).
+    1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  By FFT correlations on the grid: the γ's, then
+    (Ω̂ B)_a = Σ_b γ_ab ⋆ B_b with one transform of each axis's rows of B and one back per axis, and the
+    product with axis a's rows of B, ~N r² flops in all (1-h arc, r = 1114: 0.6 s on one thread).
     """
-    from scipy.signal import fftconvolve
+    from scipy import fft
 
     E, count, dt = _axis_series(t_s, axis, e)
-    Bg, _, _ = _axis_series(t_s, axis, B)
     n, r = E.shape[1], B.shape[1]
     L = int(min(round(bandwidth_s / dt), n - 1))
+    nfft = fft.next_fast_len(n + 2 * L, real=True)
     weight = 1.0 - np.abs(np.arange(-L, L + 1)) / (L + 1.0)
-    M = np.eye(r)
+    FE, FC = fft.rfft(E, nfft, axis=1), fft.rfft(count, nfft, axis=1)
+    gamma = np.zeros((3, 3, 2 * L + 1))
     for a in range(3):
         for b in range(3):
-            # γ_ab(ℓ) = Σ_t E_a(t) E_b(t+ℓ) / (pairs at that lag), ℓ = -L..L
-            num = fftconvolve(E[a][::-1], E[b])[n - 1 - L:n + L]
-            pairs = np.round(fftconvolve(count[a][::-1], count[b])[n - 1 - L:n + L])
-            gamma = np.where(pairs > 0, num / np.maximum(pairs, 1.0), 0.0) * weight
-            if a == b:
-                gamma[L] -= 1.0                                     # Ω̂ - I
-            if not np.any(gamma):
-                continue
-            OB = fftconvolve(Bg[b], gamma[::-1, None], axes=0)[L:L + n]     # (Ω̂ B)_a(t) = Σ_ℓ γ_ab(ℓ) B_b(t+ℓ)
-            M += Bg[a].T @ OB
+            # γ_ab(ℓ) = Σ_t E_a(t) E_b(t+ℓ) / (pairs at that lag), ℓ = -L..L (circular correlation, padded)
+            lags = np.r_[nfft - L:nfft, 0:L + 1]
+            num = fft.irfft(np.conj(FE[a]) * FE[b], nfft)[lags]
+            pairs = np.round(fft.irfft(np.conj(FC[a]) * FC[b], nfft)[lags])
+            gamma[a, b] = np.where(pairs > 0, num / np.maximum(pairs, 1.0), 0.0) * weight
+        gamma[a, a, L] -= 1.0                                           # Ω̂ - I
+    Bg, _, _ = _axis_series(t_s, axis, B)
+    FB = fft.rfft(Bg, nfft, axis=1)                                      # (3, nfft/2+1, r)
+    # (Ω̂ B)_a(t) = Σ_b Σ_ℓ γ_ab(ℓ) B_b(t+ℓ): a correlation, the kernel's transform conjugated
+    kernel = np.zeros((3, 3, nfft))
+    kernel[..., np.r_[nfft - L:nfft, 0:L + 1]] = gamma
+    FK = np.conj(fft.rfft(kernel, nfft, axis=2))                         # (3, 3, nfft/2+1)
+    M = np.eye(r)
+    for a in range(3):
+        on = count[a] > 0
+        if not on.any() or not np.any(gamma[a]):
+            continue
+        OB = fft.irfft(np.einsum("bf,bfr->fr", FK[a], FB), nfft, axis=0)[:n][on]
+        M += Bg[a][on].T @ OB
     return 0.5 * (M + M.T)
 
 

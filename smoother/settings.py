@@ -93,8 +93,9 @@ class SmootherSettings:
                                     exclusive_minimum=True)
     residual_correlation_s: float = _f(100.0, "reported covariances widened for residuals correlated up to "
                                        "this lag, s (a Newey-West sandwich; 0: the model's covariance, which "
-                                       "takes the readings' errors for white noise).  The search and its "
-                                       "checks use the model's (docs/design/smoother.md)", minimum=0.0)
+                                       "takes the readings' errors for white noise).  Single arcs; the search, "
+                                       "its checks and the windows use the model's (docs/design/smoother.md)",
+                                       minimum=0.0)
     robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))
     huber_threshold: float = _f(3.0, "Huber threshold in units of the noise sigma", minimum=0.0,
                                 exclusive_minimum=True)

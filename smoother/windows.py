@@ -245,11 +245,11 @@ def rebuild_solution(r: WindowResult, arc: Arc, inertia: dyn.Inertia, settings: 
                        st["solve_s"])
 
 
-def _result(w: Window, sol: nlp.Solution, sub: Arc, sigma: float, accepted: bool, record: dict,
-            correlation_s: float) -> WindowResult:
-    est = nlp.to_estimate(sol, sub, sigma, "smoother", {}, correlation_s)
-    if "covariance_widening" in est.stats:
-        record["covariance_widening"] = est.stats["covariance_widening"]
+def _result(w: Window, sol: nlp.Solution, sub: Arc, sigma: float, accepted: bool, record: dict) -> WindowResult:
+    # the model's covariance: the sandwich for correlated residuals (`nlp.correlated_residuals_root`, single
+    # arcs) costs ~N r² per window (0.9 s on a 1-h arc with r = 1114 free unknowns; scaled to a 5400-s window's
+    # readings and unknowns, ~3 s each, ~55 s on the 24-h case: an estimate, not measured)
+    est = nlp.to_estimate(sol, sub, sigma, "smoother", {})
     return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
@@ -394,7 +394,7 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
         record["events"].append({"t_s": w.start_s, "kind": "rejected",
                                  "detail": f"window not accepted ({sol.status}, robust chi2/n {chi2r:.3g}); "
                                            f"its readings are left out of the output"})
-    return sol, _result(w, sol, sub, sigma, bool(accepted), record, settings.residual_correlation_s)
+    return sol, _result(w, sol, sub, sigma, bool(accepted), record)
 
 
 # --------------------------------------------------------------------------- the run
@@ -504,7 +504,7 @@ def adapt_window_field_level(w: Window, sol: nlp.Solution, r: WindowResult, arc:
         # the window's work counts the re-solve's iterations too
         rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
                    iterations=r.record["iterations"] + alt.iterations)
-        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec, settings.residual_correlation_s)
+        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
         sol, settings = alt, dataclasses.replace(settings, field_error_nT=record["raised_to_nT"])
     # and its time: the EM step, the re-solve and the result from it
     r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0

@@ -90,6 +90,25 @@ def _truth_initial(arc, truth, layout, model, k=0.0431, bias=(-12463.0, -9492.0,
                        m_knots=np.array([m] * len(model.dipole_knots_s)))
 
 
+def drifting_bias_arcs(tmp_path) -> dict:
+    """A model-consistent 10-min arc and the same with a drifting bias (100 nT in three sinusoids of 5-15 min):
+    name -> (case, arc, truth); readings 0..600 s, so the nodes fall on truth rows."""
+    consistent = SPEC.format(duration=601.0)
+    drifting = consistent.replace(
+        "[bias_drift]\nenabled = false",
+        "[bias_drift]\nenabled = true\nmodel = \"sinusoids\"\namplitude_nT = 100.0\nn_terms = 3\n"
+        "period_min_s = 300.0\nperiod_max_s = 900.0\nthermal_nT = 0.0")
+    assert drifting != consistent
+    out = {}
+    for name, spec in {"consistent": consistent, "drifting": drifting}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "spec.toml").write_text(spec)
+        simulate_spec(tmp_path / name / "spec.toml", tmp_path / name / "case")
+        case = load_case(tmp_path / name / "case" / "case.toml")
+        out[name] = case, build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
+    return out
+
+
 def test_cost_at_truth_equals_independent_residual_sum(short_case):
     case, arc, truth = short_case
     arc = arc.slice(0.0, 580.0)                  # 29 intervals of exactly 20 s: every node is a truth row
@@ -562,20 +581,9 @@ def test_correlated_residuals_widen_the_covariance_where_the_model_misses_a_drif
     """A constant-bias fit of readings whose bias drifts (100 nT in sinusoids of 5-15 min) leaves residuals
     correlated over minutes: the sandwich widens the attitude sigma toward the errors the fit makes (NEES
     nearer 3); on the model-consistent arc it leaves it as it is."""
-    consistent = SPEC.format(duration=601.0)                  # readings 0..600 s: nodes on truth rows
-    drifting = consistent.replace(
-        "[bias_drift]\nenabled = false",
-        "[bias_drift]\nenabled = true\nmodel = \"sinusoids\"\namplitude_nT = 100.0\nn_terms = 3\n"
-        "period_min_s = 300.0\nperiod_max_s = 900.0\nthermal_nT = 0.0")
-    assert drifting != consistent
     settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0, field_error_nT=0.0)
     figures = {}
-    for name, spec in {"consistent": consistent, "drifting": drifting}.items():
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "spec.toml").write_text(spec)
-        simulate_spec(tmp_path / name / "spec.toml", tmp_path / name / "case")
-        case = load_case(tmp_path / name / "case" / "case.toml")
-        arc, truth = build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
+    for name, (case, arc, truth) in drifting_bias_arcs(tmp_path).items():
         layout = _layout(arc, truth, settings)
         model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
         sol = nlp.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
@@ -586,7 +594,6 @@ def test_correlated_residuals_widen_the_covariance_where_the_model_misses_a_drif
             est = nlp.to_estimate(sol, arc, 1.0, "smoother", {}, bandwidth)
             nees[bandwidth] = errors(est, truth).nees_mean
         figures[name] = (nees, est.stats["covariance_widening"]["largest_variance_factor"])
-    print(figures)
     (nees_c, widest_c), (nees_d, widest_d) = figures["consistent"], figures["drifting"]
     assert widest_c < 1.1 and nees_c[100.0] == pytest.approx(nees_c[0.0], rel=0.05)
     assert widest_d > 3.0

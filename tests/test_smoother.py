@@ -23,7 +23,8 @@ from smoother.settings import SeedSettings, SmootherSettings
 from smoother.simulator import simulate_spec
 from smoother.telemetry import read_truth
 
-from test_nlp import SPEC, _layout, _truth_initial, one_hundredth_deg, short_case  # noqa: F401  (a fixture)
+from test_nlp import (SPEC, _layout, _truth_initial, drifting_bias_arcs, one_hundredth_deg,  # noqa: F401
+                      short_case)  # noqa: F401  (a fixture)
 
 
 def test_recovers_truth_on_a_short_model_consistent_arc(short_case):
@@ -138,20 +139,9 @@ def test_knot_spacing_longer_than_the_arc_is_an_error(short_case):
 
 def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
     """The rigid refit is kept on white residuals only: a 100-nT drifting bias keeps the flexible model."""
-    consistent = SPEC.format(duration=601.0)                  # readings 0..600 s: nodes on truth rows
-    drifting = consistent.replace(
-        "[bias_drift]\nenabled = false",
-        "[bias_drift]\nenabled = true\nmodel = \"sinusoids\"\namplitude_nT = 100.0\nn_terms = 3\n"
-        "period_min_s = 300.0\nperiod_max_s = 900.0\nthermal_nT = 0.0")
-    assert drifting != consistent
     settings = SmootherSettings(dipole="constant")
     chosen = {}
-    for name, spec in {"consistent": consistent, "drifting": drifting}.items():
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "spec.toml").write_text(spec)
-        simulate_spec(tmp_path / name / "spec.toml", tmp_path / name / "case")
-        case = load_case(tmp_path / name / "case" / "case.toml")
-        arc, truth = build_arc(case), read_truth(tmp_path / name / "case" / "truth.csv")
+    for name, (case, arc, truth) in drifting_bias_arcs(tmp_path).items():
         inertia = dyn.Inertia(case.inertia_kg_m2)
         layout = _layout(arc, truth, settings)
         model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")

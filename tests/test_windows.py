@@ -91,7 +91,7 @@ def _chain(arc, truth, inertia, settings, ws):
             init = nlp.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
             sol = nlp.solve(sub, inertia, settings, model, init, 1.0, prior=prior, layout=layout)
         assert sol.success, sol.status
-        results.append(wn._result(w, sol, sub, 1.0, True, {}, 0.0))
+        results.append(wn._result(w, sol, sub, 1.0, True, {}))
         prev = sol
     layout = nlp.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
     model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
