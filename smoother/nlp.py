@@ -1219,12 +1219,20 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     return out_att, out_w
 
 
-def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Readings' values on a regular time grid, one channel per sensor axis: (3, G, ...) sums, (3, G) counts,
-    and the grid step (the closest spacing of two readings, at least a tenth of the median one)."""
-    u = np.unique(t_s)
-    gaps = np.diff(u)
-    dt = float(max(gaps.min(), 0.1 * np.median(gaps))) if len(gaps) else 1.0
+def grid_step(t_s: np.ndarray, axis: np.ndarray) -> float:
+    """The step of `_axis_series`'s grid: a third of the median spacing of one axis's readings, the closest
+    of the three axes (1 s for 1-Hz round-robin readings, 1/3 s for all three axes each second, jittered or
+    not; a grid of the closest spacing of any two readings held 3.6 million steps for an hour of jittered
+    all-axes readings)."""
+    spacings = [np.median(np.diff(t_s[axis == a])) for a in range(3) if np.sum(axis == a) > 1]
+    step = min(spacings) / 3.0 if spacings else 1.0
+    return float(step) if step > 0 else 1.0
+
+
+def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray,
+                 dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Readings' values on a regular time grid of step ``dt``, one channel per sensor axis: (3, G, ...) sums
+    (readings of one axis closer than the step share a cell) and (3, G) counts."""
     g = np.round((t_s - t_s[0]) / dt).astype(int)
     n = int(g.max()) + 1
     out = np.zeros((3, n) + values.shape[1:])
@@ -1234,14 +1242,14 @@ def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray) -> tuple
         out[axis, g] = values
     else:                                       # readings closer than the grid step: their sums
         np.add.at(out, (axis, g), values)
-    return out, count, dt
+    return out, count
 
 
 def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndarray,
                     bandwidth_s: float) -> np.ndarray:
     """I + Bᵀ (Ω̂ − I) B of readings at ``t_s`` on sensor ``axis`` with normalised residuals ``e`` and rows B.
 
-    Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`_axis_series`), a, b their axes,
+    Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`grid_step`), a, b their axes,
     γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes, w the Bartlett weight
     1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  By FFT correlations on the grid: the γ's, then
     (Ω̂ B)_a = Σ_b γ_ab ⋆ B_b with one transform of each axis's rows of B and one back per axis, and the
@@ -1249,7 +1257,8 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     """
     from scipy import fft
 
-    E, count, dt = _axis_series(t_s, axis, e)
+    dt = grid_step(t_s, axis)
+    E, count = _axis_series(t_s, axis, e, dt)
     n, r = E.shape[1], B.shape[1]
     L = int(min(round(bandwidth_s / dt), n - 1))
     nfft = fft.next_fast_len(n + 2 * L, real=True)
@@ -1264,7 +1273,7 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
             pairs = np.round(fft.irfft(np.conj(FC[a]) * FC[b], nfft)[lags])
             gamma[a, b] = np.where(pairs > 0, num / np.maximum(pairs, 1.0), 0.0) * weight
         gamma[a, a, L] -= 1.0                                           # Ω̂ - I
-    Bg, _, _ = _axis_series(t_s, axis, B)
+    Bg, _ = _axis_series(t_s, axis, B, dt)
     FB = fft.rfft(Bg, nfft, axis=1)                                      # (3, nfft/2+1, r)
     # (Ω̂ B)_a(t) = Σ_b Σ_ℓ γ_ab(ℓ) B_b(t+ℓ): a correlation, the kernel's transform conjugated
     kernel = np.zeros((3, 3, nfft))

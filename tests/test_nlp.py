@@ -598,3 +598,20 @@ def test_correlated_residuals_widen_the_covariance_where_the_model_misses_a_drif
     assert widest_c < 1.1 and nees_c[100.0] == pytest.approx(nees_c[0.0], rel=0.05)
     assert widest_d > 3.0
     assert nees_d[0.0] > 6.0 and abs(np.log(nees_d[100.0] / 3.0)) < 0.5 * abs(np.log(nees_d[0.0] / 3.0))
+
+
+def test_the_sandwich_grid_follows_each_axis_spacing_even_with_jittered_readings():
+    """The grid step is a third of an axis's median spacing: 1 s for 1-Hz round-robin readings, 1/3 s for all
+    three axes each second with millisecond jitter (the closest two readings, 1 ms apart, made a grid of 3.6
+    million steps for an hour: 90 GB); white residuals on such readings leave the middle at the identity."""
+    rng = np.random.default_rng(5)
+    t_rr = np.arange(0.0, 3600.0)
+    assert nlp.grid_step(t_rr, np.arange(3600) % 3) == pytest.approx(1.0)
+    t = np.repeat(np.arange(0.0, 3600.0), 3) + rng.uniform(0.0, 0.005, 10800)
+    axis = np.tile([0, 1, 2], 3600)
+    order = np.argsort(t, kind="stable")
+    t, axis = t[order], axis[order]
+    assert nlp.grid_step(t, axis) == pytest.approx(1.0 / 3.0, rel=0.01)
+    B = rng.normal(size=(len(t), 3)) / np.sqrt(len(t))
+    M = nlp.sandwich_middle(t, axis, rng.normal(size=len(t)), B, 100.0)
+    np.testing.assert_allclose(M, np.eye(3), atol=0.1)
