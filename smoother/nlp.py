@@ -1219,6 +1219,11 @@ def slot_covariances(sol: Solution, root: np.ndarray) -> tuple[np.ndarray, np.nd
     return out_att, out_w
 
 
+#: Columns of B on the sandwich's time grids at a time (`sandwich_middle`): ~3 G x 256 x 24 bytes of grids and
+#: transforms, 66 MB for an hour of 1-Hz round-robin readings instead of 290 MB for all 1114 at once.
+SANDWICH_COLUMNS = 256
+
+
 def grid_step(t_s: np.ndarray, axis: np.ndarray) -> float:
     """The step of `_axis_series`'s grid: a third of the median spacing of one axis's readings, the closest
     of the three axes (1 s for 1-Hz round-robin readings, 1/3 s for all three axes each second, jittered or
@@ -1252,8 +1257,9 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`grid_step`), a, b their axes,
     γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes, w the Bartlett weight
     1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  By FFT correlations on the grid: the γ's, then
-    (Ω̂ B)_a = Σ_b γ_ab ⋆ B_b with one transform of each axis's rows of B and one back per axis, and the
-    product with axis a's rows of B, ~N r² flops in all (1-h arc, r = 1114: 0.6 s on one thread).
+    (Ω̂ B)_a = Σ_b γ_ab ⋆ B_b with one transform of each axis's rows of B and one back per axis (a block of
+    `SANDWICH_COLUMNS` columns at a time), and the product with axis a's rows of B, ~N r² flops in all
+    (1-h arc, r = 1114: 0.7 s on one thread).
     """
     from scipy import fft
 
@@ -1265,27 +1271,38 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     weight = 1.0 - np.abs(np.arange(-L, L + 1)) / (L + 1.0)
     FE, FC = fft.rfft(E, nfft, axis=1), fft.rfft(count, nfft, axis=1)
     gamma = np.zeros((3, 3, 2 * L + 1))
+    lags = np.r_[nfft - L:nfft, 0:L + 1]        # ℓ = -L..L in the padded transforms' circular order
     for a in range(3):
         for b in range(3):
-            # γ_ab(ℓ) = Σ_t E_a(t) E_b(t+ℓ) / (pairs at that lag), ℓ = -L..L (circular correlation, padded)
-            lags = np.r_[nfft - L:nfft, 0:L + 1]
+            # γ_ab(ℓ) = Σ_t E_a(t) E_b(t+ℓ) / (pairs at that lag)
             num = fft.irfft(np.conj(FE[a]) * FE[b], nfft)[lags]
             pairs = np.round(fft.irfft(np.conj(FC[a]) * FC[b], nfft)[lags])
             gamma[a, b] = np.where(pairs > 0, num / np.maximum(pairs, 1.0), 0.0) * weight
         gamma[a, a, L] -= 1.0                                           # Ω̂ - I
-    Bg, _ = _axis_series(t_s, axis, B, dt)
-    FB = fft.rfft(Bg, nfft, axis=1)                                      # (3, nfft/2+1, r)
     # (Ω̂ B)_a(t) = Σ_b Σ_ℓ γ_ab(ℓ) B_b(t+ℓ): a correlation, the kernel's transform conjugated
     kernel = np.zeros((3, 3, nfft))
-    kernel[..., np.r_[nfft - L:nfft, 0:L + 1]] = gamma
+    kernel[..., lags] = gamma
     FK = np.conj(fft.rfft(kernel, nfft, axis=2))                         # (3, 3, nfft/2+1)
-    M = np.eye(r)
+    g = np.round((t_s - t_s[0]) / dt).astype(int)
+    lefts = []                                  # per axis: its grid cells and B's rows summed in each
     for a in range(3):
-        on = count[a] > 0
-        if not on.any() or not np.any(gamma[a]):
-            continue
-        OB = fft.irfft(np.einsum("bf,bfr->fr", FK[a], FB), nfft, axis=0)[:n][on]
-        M += Bg[a][on].T @ OB
+        sel = axis == a
+        cells, inv = np.unique(g[sel], return_inverse=True)
+        left = np.zeros((len(cells), r))
+        if len(cells) == int(sel.sum()):
+            left[inv] = B[sel]
+        else:
+            np.add.at(left, inv, B[sel])
+        lefts.append((cells, left))
+    M = np.eye(r)
+    for c0 in range(0, r, SANDWICH_COLUMNS):   # B's columns a block at a time: the grids hold ~3 G of them
+        cols = slice(c0, min(c0 + SANDWICH_COLUMNS, r))
+        Bg, _ = _axis_series(t_s, axis, B[:, cols], dt)
+        FB = fft.rfft(Bg, nfft, axis=1)                                  # (3, nfft/2+1, block)
+        for a, (cells, left) in enumerate(lefts):
+            if len(cells) and np.any(gamma[a]):
+                OB = fft.irfft(np.einsum("bf,bfr->fr", FK[a], FB), nfft, axis=0)[cells]
+                M[:, cols] += left.T @ OB
     return 0.5 * (M + M.T)
 
 
