@@ -312,7 +312,10 @@ def test_when_the_filter_bank_picks_the_walk_the_smoothers_fits_decide(tmp_path)
     assert est.stats["panels_choice"]["chosen"] == "walk"
     fc = est.stats["faces_check"]
     assert fc["chosen"] == "panels" and fc["panels_score"] < fc["walk_score"] and est.stats["panels"] == "on"
-    assert est.stats["attempts"][-1]["candidate"] == "faces"
+    # the answer is the faces' fit, or a fit from its start turned about the field: the arc's first starts led
+    # nowhere, so the faces' answer gets its second opinions (5060719; 8 attempts in the sweep of 2026-12-23)
+    answer = [a["candidate"] for a in est.stats["attempts"] if a.get("answer")]
+    assert answer == ["faces"] or (len(answer) == 1 and str(answer[0]).startswith("turned"))
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.06
 
