@@ -1225,29 +1225,24 @@ SANDWICH_COLUMNS = 256
 
 
 def grid_step(t_s: np.ndarray, axis: np.ndarray) -> float:
-    """The step of `_axis_series`'s grid: a third of the median spacing of one axis's readings, the closest
-    of the three axes (1 s for 1-Hz round-robin readings, 1/3 s for all three axes each second, jittered or
-    not; a grid of the closest spacing of any two readings held 3.6 million steps for an hour of jittered
-    all-axes readings)."""
+    """The step of `sandwich_middle`'s time grid: a third of the median spacing of one axis's readings, the
+    closest of the three axes (1 s for 1-Hz round-robin readings, 1/3 s for all three axes each second,
+    jittered or not; a grid of the closest spacing of any two readings held 3.6 million steps for an hour of
+    jittered all-axes readings)."""
     spacings = [np.median(np.diff(t_s[axis == a])) for a in range(3) if np.sum(axis == a) > 1]
     step = min(spacings) / 3.0 if spacings else 1.0
     return float(step) if step > 0 else 1.0
 
 
-def _axis_series(t_s: np.ndarray, axis: np.ndarray, values: np.ndarray,
-                 dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Readings' values on a regular time grid of step ``dt``, one channel per sensor axis: (3, G, ...) sums
-    (readings of one axis closer than the step share a cell) and (3, G) counts."""
-    g = np.round((t_s - t_s[0]) / dt).astype(int)
-    n = int(g.max()) + 1
+def _axis_series(g: np.ndarray, axis: np.ndarray, values: np.ndarray, n: int, shared: bool) -> np.ndarray:
+    """Readings' values on a regular time grid of ``n`` cells, reading i in cell ``g[i]`` of its sensor
+    ``axis``'s channel: (3, n, ...) sums (``shared``: some readings of one axis share a cell)."""
     out = np.zeros((3, n) + values.shape[1:])
-    count = np.zeros((3, n))
-    np.add.at(count, (axis, g), 1.0)
-    if count.max() <= 1.0:
-        out[axis, g] = values
-    else:                                       # readings closer than the grid step: their sums
+    if shared:
         np.add.at(out, (axis, g), values)
-    return out, count
+    else:
+        out[axis, g] = values
+    return out
 
 
 def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndarray,
@@ -1264,8 +1259,12 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     from scipy import fft
 
     dt = grid_step(t_s, axis)
-    E, count = _axis_series(t_s, axis, e, dt)
-    n, r = E.shape[1], B.shape[1]
+    g = np.round((t_s - t_s[0]) / dt).astype(int)   # the readings' grid cells, closer ones than dt sharing one
+    n, r = int(g.max()) + 1, B.shape[1]
+    count = np.zeros((3, n))
+    np.add.at(count, (axis, g), 1.0)
+    shared = bool(count.max() > 1.0)
+    E = _axis_series(g, axis, e, n, shared)
     L = int(min(round(bandwidth_s / dt), n - 1))
     nfft = fft.next_fast_len(n + 2 * L, real=True)
     weight = 1.0 - np.abs(np.arange(-L, L + 1)) / (L + 1.0)
@@ -1283,7 +1282,6 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     kernel = np.zeros((3, 3, nfft))
     kernel[..., lags] = gamma
     FK = np.conj(fft.rfft(kernel, nfft, axis=2))                         # (3, 3, nfft/2+1)
-    g = np.round((t_s - t_s[0]) / dt).astype(int)
     lefts = []                                  # per axis: its grid cells and B's rows summed in each
     for a in range(3):
         sel = axis == a
@@ -1297,7 +1295,7 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     M = np.eye(r)
     for c0 in range(0, r, SANDWICH_COLUMNS):   # B's columns a block at a time: the grids hold ~3 G of them
         cols = slice(c0, min(c0 + SANDWICH_COLUMNS, r))
-        Bg, _ = _axis_series(t_s, axis, B[:, cols], dt)
+        Bg = _axis_series(g, axis, B[:, cols], n, shared)
         FB = fft.rfft(Bg, nfft, axis=1)                                  # (3, nfft/2+1, block)
         for a, (cells, left) in enumerate(lefts):
             if len(cells) and np.any(gamma[a]):

@@ -260,11 +260,13 @@ class Search:
         return continuation(self.arc, self.inertia, settings, start, float(self.arc.t_s[0]), covered_s,
                             self.sigma, self.dipole, progress=self.progress, **kw)
 
-    def record(self, candidate, sol: Solution, stages: list[dict], seed_rms: float = float("nan")) -> bool:
-        """File a continuation run as the next attempt; whether it reached the whole arc."""
+    def record(self, candidate, sol: Solution, chi2_robust: float, stages: list[dict],
+               seed_rms: float = float("nan")) -> bool:
+        """File a continuation run (its fit ``sol`` of robust chi2/n ``chi2_robust``) as the next attempt;
+        whether it reached the whole arc."""
         whole = not stages[-1].get("abandoned", False)
         self.attempts.append({"candidate": candidate, "seed_rms": seed_rms, "chi2": sol.chi2,
-                              "chi2_robust": sol.chi2_robust(self.sigma), "status": sol.status,
+                              "chi2_robust": chi2_robust, "status": sol.status,
                               "stages": stages, "whole_arc": whole})
         return whole
 
@@ -324,7 +326,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         sol, stages = search.solve_from(settings, start, cand.covered_s, resolve=chooser, failed=failed)
         settings = chooser(settings) if chooser.record is not None else settings
         chi2r = sol.chi2_robust(sigma)
-        whole = search.record(attempt, sol, stages, cand.rms)
+        whole = search.record(attempt, sol, chi2r, stages, cand.rms)
         white = chi2r <= white_limit(int(np.sum(sol.layout.reading >= 0)))
         if whole and white:
             search.white_fits.append((f"seed candidate {attempt}", sol.x_nodes[:, :4].copy(), chi2r))
@@ -385,7 +387,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
                       f"was not white noise (robust chi2/n {refuted['chi2_robust']:.3g} > "
                       f"{refuted['limit']:.3g})")
     elif accepted and settings.rigid_check:
-        sol, chi2r, choice = _rigid_check(sol, chi2r, search, settings)
+        (sol, chi2r, best_attempt), choice = _rigid_check(Answer(sol, chi2r, best_attempt), search, settings)
         scores = (f"; score {choice['rigid_score']:.1f} against the flexible fit's {choice['flexible_score']:.1f}"
                   if "rigid_score" in choice else "")
         if choice["chosen"] == "rigid" and "rigid_status" not in choice:
@@ -501,7 +503,7 @@ def _faces_check(answer: Answer, best_from: tuple, search: Search,
     alt_settings = dataclasses.replace(settings, panels="on")
     alt, stages = search.solve_from(dataclasses.replace(alt_settings, rigid_check=False), start, covered_s)
     alt_chi2 = alt.chi2_robust(sigma)
-    whole = search.record("faces", alt, stages)
+    whole = search.record("faces", alt, alt_chi2, stages)
     record = {"walk_chi2_robust": answer.chi2_robust, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
               "walk_score": fit_score(answer.solution, sigma), "chosen": "walk"}
     if not (whole and alt.success and alt_chi2 <= settings.chi2_accept):
@@ -569,7 +571,7 @@ def _turned_opinions(answer: Answer, covered_s: float, why: str, search: Search,
     for angle in TURNED_STARTS_DEG:
         alt, stages = search.solve_from(settings, turned_start(answer.solution, search.arc, angle), covered_s)
         alt_chi2 = alt.chi2_robust(search.sigma)
-        whole = search.record(f"turned {angle:g}", alt, stages)
+        whole = search.record(f"turned {angle:g}", alt, alt_chi2, stages)
         label = f"the start turned {angle:g} deg about the field"
         if whole and alt_chi2 <= white_limit(n) and alt.x_nodes.shape == sol.x_nodes.shape:
             search.white_fits.append((label, alt.x_nodes[:, :4].copy(), alt_chi2))
@@ -780,9 +782,8 @@ def is_rigid(sol: Solution, settings: SmootherSettings, t1_s: float) -> bool:
                 or (sol.model.dipole == "linear" and len(sol.model.dipole_knots_s) > n_rigid))
 
 
-def _rigid_check(sol: Solution, chi2r: float, search: Search,
-                 settings: SmootherSettings) -> tuple[Solution, float, dict]:
-    """Refit with the rigid model from the flexible fit ``sol``; keep it when it passes two tests.
+def _rigid_check(answer: Answer, search: Search, settings: SmootherSettings) -> tuple[Answer, dict]:
+    """Refit with the rigid model from the flexible fit of the answer; keep it when it passes two tests.
 
     The random walks of bias and dipole and the process torque cost accuracy
     when nothing in the readings needs them (measured on a model-consistent
@@ -802,9 +803,10 @@ def _rigid_check(sol: Solution, chi2r: float, search: Search,
     An arc whose continuation stayed rigid and white to the end (``sol`` rigid)
     is kept without test (2): it has no flexible fit, and solving one from it
     cost 25-40 s more per model-consistent 1-h arc on one thread (the
-    global-convergence sweep 3x slower, every rigid answer kept).  Returns the kept solution, its robust
-    chi2/n and the record.
+    global-convergence sweep 3x slower, every rigid answer kept).  Returns the kept answer (the rigid refit
+    standing for the attempt it was made from) and the record.
     """
+    sol, chi2r = answer.solution, answer.chi2_robust
     arc, sigma = search.arc, search.sigma
     limit = white_limit(int(np.sum(sol.layout.reading >= 0)))
     out = {"flexible_chi2_robust": chi2r, "limit": limit, "chosen": "flexible"}
@@ -813,7 +815,7 @@ def _rigid_check(sol: Solution, chi2r: float, search: Search,
     if is_rigid(sol, settings, t1):     # already the rigid model (a continuation that stayed white to the end)
         out["chosen"] = "rigid"
         out["rigid_chi2_robust"] = chi2r
-        return sol, chi2r, out
+        return answer, out
     dipole = sol.model.dipole
     if dipole == "linear" and (t1 - t0) < 2 * rs.dipole_knot_s:
         dipole = "constant"
@@ -827,12 +829,12 @@ def _rigid_check(sol: Solution, chi2r: float, search: Search,
     out.update(rigid_chi2_robust=r_chi2, rigid_status=rigid.status, rigid_iterations=rigid.iterations,
                rigid_solve_s=rigid.solve_s)
     if not (rigid.success and r_chi2 <= limit):
-        return sol, chi2r, out
+        return answer, out
     out.update(rigid_score=fit_score(rigid, sigma), flexible_score=fit_score(sol, sigma))
     if out["flexible_score"] < out["rigid_score"]:
-        return sol, chi2r, out
+        return answer, out
     out["chosen"] = "rigid"
-    return rigid, r_chi2, out
+    return Answer(rigid, r_chi2, answer.attempt), out
 
 
 def reading_sigma(arc: Arc) -> tuple[float, str]:

@@ -148,9 +148,13 @@ def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
         sol = nlp.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0,
                         layout=layout)
         chi2r = sol.chi2_robust(1.0)
-        _, _, choice = sm._rigid_check(sol, chi2r, sm.Search(arc, inertia, 1.0, "constant"), settings)
+        kept, choice = sm._rigid_check(sm.Answer(sol, chi2r, 3), sm.Search(arc, inertia, 1.0, "constant"),
+                                       settings)
         chosen[name] = choice["chosen"]
         assert choice["flexible_chi2_robust"] < choice["rigid_chi2_robust"] + 1e-9
+        assert kept.attempt == 3                 # the rigid refit stands for the attempt it was made from
+        assert (kept.solution is sol) == (choice["chosen"] == "flexible")
+        assert kept.chi2_robust == pytest.approx(kept.solution.chi2_robust(1.0))
     assert chosen == {"consistent": "rigid", "drifting": "flexible"}
 
 
