@@ -45,7 +45,7 @@ from . import attitude as att
 from . import dynamics as dyn
 from .arc import Arc
 from .errors import SmootherError
-from .results import Estimate, ParameterSeries
+from .results import OUTLIER_SIGMAS, Estimate, ParameterSeries
 from .settings import SmootherSettings
 from .sun import sun_and_light
 
@@ -1246,11 +1246,13 @@ def _axis_series(g: np.ndarray, axis: np.ndarray, values: np.ndarray, n: int, sh
 
 
 def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndarray,
-                    bandwidth_s: float) -> np.ndarray:
+                    bandwidth_s: float, inlier: np.ndarray | None = None) -> np.ndarray:
     """I + Bᵀ (Ω̂ − I) B of readings at ``t_s`` on sensor ``axis`` with normalised residuals ``e`` and rows B.
 
     Ω̂[i, j] = w(ℓ) γ_ab(ℓ), ℓ = t_j − t_i on the readings' time grid (`grid_step`), a, b their axes,
-    γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes, w the Bartlett weight
+    γ_ab(ℓ) the mean of e_i e_j over the pairs at that lag and those axes (pairs of ``inlier`` readings only,
+    when given: the γ's are pooled over the whole arc, and one outlier's e² would otherwise stand in every
+    reading's variance), w the Bartlett weight
     1 − |ℓ|/(L+1) up to L = ``bandwidth_s`` (zero beyond).  By FFT correlations on the grid: the γ's, then
     (Ω̂ B)_a = Σ_b γ_ab ⋆ B_b with one transform of each axis's rows of B and one back per axis (a block of
     `SANDWICH_COLUMNS` columns at a time), and the product with axis a's rows of B, ~N r² flops in all
@@ -1264,6 +1266,11 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     count = np.zeros((3, n))
     np.add.at(count, (axis, g), 1.0)
     shared = bool(count.max() > 1.0)
+    if inlier is not None:                      # outliers: neither residuals nor pairs of the γ's
+        use = np.asarray(inlier, dtype=bool)
+        e = np.where(use, e, 0.0)
+        count = np.zeros((3, n))
+        np.add.at(count, (axis[use], g[use]), 1.0)
     E = _axis_series(g, axis, e, n, shared)
     L = int(min(round(bandwidth_s / dt), n - 1))
     nfft = fft.next_fast_len(n + 2 * L, real=True)
@@ -1304,7 +1311,8 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     return 0.5 * (M + M.T)
 
 
-def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float) -> tuple[np.ndarray, float]:
+def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float,
+                              sigma: float | None = None) -> tuple[np.ndarray, float]:
     """The covariance root widened for serially correlated residuals (Newey & West 1987), and its widest factor.
 
     The model's covariance (`covariance_root`) takes the readings' errors for white noise.  What the model
@@ -1315,7 +1323,10 @@ def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float) -> tu
     covariances up to ``bandwidth_s`` (`sandwich_middle`).  Its eigenvalues below one are raised to one:
     the sandwich only widens (residuals a little below the noise, or a sampling wobble of Ω̂, never make
     the answer surer than the model).  White residuals leave the covariance as it is (model-consistent
-    1-h arcs: largest factor 1.0001 at 100 s); docs/design/smoother.md has the measurements.
+    1-h arcs: largest factor 1.0001 at 100 s); docs/design/smoother.md has the measurements.  With the
+    reading ``sigma``, readings beyond `OUTLIER_SIGMAS` are left out of Ω̂'s covariances (their rows stay:
+    the robust loss has already made them small): one reading 690 sigma off widened every direction of a
+    600-s arc 20x (robust root e² = 4161 against ~1).
     Returns (S', the largest variance factor).
     """
     root = covariance_root(sol)
@@ -1323,7 +1334,8 @@ def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float) -> tu
     rows = np.flatnonzero(sol.layout.reading.ravel() >= 0)
     idx = sol.layout.reading.ravel()[rows]
     B = np.asarray(lin["J"][rows] @ root)
-    M = sandwich_middle(arc.t_s[idx], arc.axis[idx], np.asarray(lin["E"])[rows], B, bandwidth_s)
+    inlier = None if sigma is None else np.abs(sol.e_raw.ravel()[rows] / sigma) <= OUTLIER_SIGMAS
+    M = sandwich_middle(arc.t_s[idx], arc.axis[idx], np.asarray(lin["E"])[rows], B, bandwidth_s, inlier)
     mu, V = np.linalg.eigh(M)
     mu = np.maximum(mu, 1.0)
     return root @ (V * np.sqrt(mu)), float(mu.max())
@@ -1633,7 +1645,7 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict,
     root = covariance_root(sol)
     stats = dict(stats)
     if correlation_s > 0:
-        root, widest = correlated_residuals_root(sol, arc, correlation_s)
+        root, widest = correlated_residuals_root(sol, arc, correlation_s, sigma)
         stats["covariance_widening"] = {"bandwidth_s": correlation_s, "largest_variance_factor": widest}
 
     def var(rows):                              # the variances of the unknowns ``rows``

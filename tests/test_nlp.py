@@ -615,3 +615,18 @@ def test_the_sandwich_grid_follows_each_axis_spacing_even_with_jittered_readings
     B = rng.normal(size=(len(t), 3)) / np.sqrt(len(t))
     M = nlp.sandwich_middle(t, axis, rng.normal(size=len(t)), B, 100.0)
     np.testing.assert_allclose(M, np.eye(3), atol=0.1)
+
+
+def test_an_outlier_stays_out_of_the_sandwich():
+    """The residuals' covariances are pooled over the arc, so one wild reading would stand in every reading's
+    variance (a 600-s arc of the flare-sensitivity sweep: one reading 690 sigma off, robust root e² = 4161,
+    widened every direction 20x); readings flagged as outliers leave the γ's, white residuals stay at I."""
+    rng = np.random.default_rng(6)
+    t = np.arange(0.0, 3600.0)
+    axis = np.arange(3600) % 3
+    e = rng.normal(size=3600)
+    e[1000] = 100.0
+    B = rng.normal(size=(3600, 3)) / np.sqrt(3600.0)
+    assert np.linalg.eigvalsh(nlp.sandwich_middle(t, axis, e, B, 100.0)).max() > 2.5
+    M = nlp.sandwich_middle(t, axis, e, B, 100.0, inlier=np.abs(e) <= 5.0)
+    np.testing.assert_allclose(M, np.eye(3), atol=0.1)
