@@ -412,6 +412,13 @@ def _fig_consistency(page: _Page) -> None:
                          label=f"{m}: median {np.median(r):.2g}")
         axh.axvline(1.0, color="k", lw=1)
         axh.set(xscale="log", xlabel="attitude error RMS / predicted 1-sigma (accepted runs)", ylabel="runs")
+        # the ratios often span less than a decade: matplotlib then labels every minor tick, overprinted
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        axh.xaxis.set_major_formatter(ScalarFormatter())
+        axh.xaxis.set_minor_formatter(NullFormatter())
+        axh.set_xticks([t for t in (0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0)
+                        if edges[0] <= t <= edges[-1]] or [1.0])
         axh.legend(fontsize=8)
         axh.grid(True, which="both", alpha=0.3)
     fig.suptitle("Consistency: the error against the method's own 1-sigma", fontsize=11)
