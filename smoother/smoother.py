@@ -444,6 +444,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "accepted": accepted, "model_choice": choice, "panels_choice": chooser.record, "faces_check": faces,
         "panels": settings.panels,
     }
+    kept = rigid_kept_warning(choice) if accepted else None
+    if kept is not None:
+        stats.setdefault("warnings", []).append(kept)
     ambiguity = distinct_white_fits(search.white_fits, sol.x_nodes[:, :4]) if accepted else None
     if ambiguity is not None:
         stats["ambiguity"] = ambiguity
@@ -459,6 +462,25 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
     return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+
+
+def rigid_kept_warning(choice: dict | None) -> str | None:
+    """The warning of an answer whose rigid refit was kept over the random-walk fit (`_rigid_check`), else None.
+
+    The rigid model holds no process torque and no dipole variation between its knots: what the spacecraft
+    has of them the attitude absorbs about the field, where no residual shows it, and the sigma does not
+    cover it.  Every such answer of the sweeps was overconfident (varied-missions draws 7 and 19: errors 0.30
+    and 0.59 deg against 0.07- and 0.30-deg sigmas, NEES 14 and 10); neither the correlated-residual sandwich,
+    nor a consider covariance scaled by REML, nor Akaike-weighted model averaging widened them
+    (docs/design/smoother.md).  An answer that stayed rigid through the continuation (no flexible fit to
+    compare: the model-consistent arcs) is not warned.
+    """
+    if not choice or choice.get("chosen") != "rigid" or "rigid_status" not in choice:
+        return None
+    return (f"the rigid model (no process torque, no dipole variation between its knots) was kept over the "
+            f"random-walk fit (robust chi2/n {choice['rigid_chi2_robust']:.4g} against "
+            f"{choice['flexible_chi2_robust']:.4g}): the sigma assumes the spacecraft has no torque the rigid model "
+            f"lacks; where it has, the attitude absorbs it about the field and the error can be 2-3x the sigma")
 
 
 def _stage_solve_s(stage: dict) -> float:

@@ -153,6 +153,8 @@ def test_the_rigid_check_keeps_the_random_walks_when_the_bias_drifts(tmp_path):
         chosen[name] = choice["chosen"]
         assert choice["flexible_chi2_robust"] < choice["rigid_chi2_robust"] + 1e-9
         assert kept.attempt == 3                 # the rigid refit stands for the attempt it was made from
+        # a rigid refit kept over the flexible fit is warned: its sigma leaves out what the walks would carry
+        assert (sm.rigid_kept_warning(choice) is not None) == (choice["chosen"] == "rigid")
         assert (kept.solution is sol) == (choice["chosen"] == "flexible")
         assert kept.chi2_robust == pytest.approx(kept.solution.chi2_robust(1.0))
     assert chosen == {"consistent": "rigid", "drifting": "flexible"}
