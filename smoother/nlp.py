@@ -1263,15 +1263,11 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
     dt = grid_step(t_s, axis)
     g = np.round((t_s - t_s[0]) / dt).astype(int)   # the readings' grid cells, closer ones than dt sharing one
     n, r = int(g.max()) + 1, B.shape[1]
-    count = np.zeros((3, n))
-    np.add.at(count, (axis, g), 1.0)
-    shared = bool(count.max() > 1.0)
-    if inlier is not None:                      # outliers: neither residuals nor pairs of the γ's
-        use = np.asarray(inlier, dtype=bool)
-        e = np.where(use, e, 0.0)
-        count = np.zeros((3, n))
-        np.add.at(count, (axis[use], g[use]), 1.0)
-    E = _axis_series(g, axis, e, n, shared)
+    shared = len(np.unique(axis * n + g)) < len(g)            # some readings of one axis share a cell
+    use = np.ones(len(g), dtype=bool) if inlier is None else np.asarray(inlier, dtype=bool)
+    count = np.zeros((3, n))                    # the γ's pairs: outliers count for neither them nor the sums
+    np.add.at(count, (axis[use], g[use]), 1.0)
+    E = _axis_series(g, axis, np.where(use, e, 0.0), n, shared)
     L = int(min(round(bandwidth_s / dt), n - 1))
     nfft = fft.next_fast_len(n + 2 * L, real=True)
     weight = 1.0 - np.abs(np.arange(-L, L + 1)) / (L + 1.0)
@@ -1312,7 +1308,7 @@ def sandwich_middle(t_s: np.ndarray, axis: np.ndarray, e: np.ndarray, B: np.ndar
 
 
 def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float,
-                              sigma: float | None = None) -> tuple[np.ndarray, float]:
+                              sigma: float) -> tuple[np.ndarray, float]:
     """The covariance root widened for serially correlated residuals (Newey & West 1987), and its widest factor.
 
     The model's covariance (`covariance_root`) takes the readings' errors for white noise.  What the model
@@ -1323,8 +1319,8 @@ def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float,
     covariances up to ``bandwidth_s`` (`sandwich_middle`).  Its eigenvalues below one are raised to one:
     the sandwich only widens (residuals a little below the noise, or a sampling wobble of Ω̂, never make
     the answer surer than the model).  White residuals leave the covariance as it is (model-consistent
-    1-h arcs: largest factor 1.0001 at 100 s); docs/design/smoother.md has the measurements.  With the
-    reading ``sigma``, readings beyond `OUTLIER_SIGMAS` are left out of Ω̂'s covariances (their rows stay:
+    1-h arcs: largest factor 1.0001 at 100 s); docs/design/smoother.md has the measurements.  Readings
+    beyond `OUTLIER_SIGMAS` of the reading ``sigma`` are left out of Ω̂'s covariances (their rows stay:
     the robust loss has already made them small): one reading 690 sigma off widened every direction of a
     600-s arc 20x (robust root e² = 4161 against ~1).
     Returns (S', the largest variance factor).
@@ -1334,7 +1330,7 @@ def correlated_residuals_root(sol: Solution, arc: Arc, bandwidth_s: float,
     rows = np.flatnonzero(sol.layout.reading.ravel() >= 0)
     idx = sol.layout.reading.ravel()[rows]
     B = np.asarray(lin["J"][rows] @ root)
-    inlier = None if sigma is None else np.abs(sol.e_raw.ravel()[rows] / sigma) <= OUTLIER_SIGMAS
+    inlier = np.abs(sol.e_raw.ravel()[rows] / sigma) <= OUTLIER_SIGMAS
     M = sandwich_middle(arc.t_s[idx], arc.axis[idx], np.asarray(lin["E"])[rows], B, bandwidth_s, inlier)
     mu, V = np.linalg.eigh(M)
     mu = np.maximum(mu, 1.0)
