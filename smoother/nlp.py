@@ -216,6 +216,23 @@ def _pseudo_huber_root(r, delta):
     return r * ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + (r / delta) ** 2)))
 
 
+def irls_row_scale(r, delta):
+    """The factor sqrt(2a / (1 + a)), a = sqrt(1 + (r/δ)²), from a row of `_pseudo_huber_root`'s Jacobian
+    to the row iteratively reweighted least squares gives the reading.
+
+    The Gauss-Newton Hessian of ½ e(r)² weighs a reading's row by e'(r)² = (1 + a) / (2a²); IRLS by
+    ψ(r)/r = 1/a, the weight of the quadratic that majorises the kernel at r.  Both are 1 for an inlier;
+    for |r| >> δ the root's weight is half of IRLS's, so that its step moves a residual by 2r where the
+    kernel is linear: it flips the residual's sign instead of removing it.  Across a continuation stage's
+    new span, tens of sigma off in the open-loop prediction, the solve then crept down the cost by
+    ~15 % an iteration with full steps (the 24-h case's first window, 35 iterations of its 3840-s stage;
+    with IRLS rows 10, docs/design/smoother.md).  Only the Hessian changes: the cost, its gradient, the
+    optimum and the covariance (`linear_jacobians`, the root's Jacobian) are the same.
+    """
+    a = ca.sqrt(1.0 + (r / delta) ** 2)
+    return ca.sqrt(2.0 * a / (1.0 + a))
+
+
 @dataclass
 class _Problem:
     """One built NLP (a shape) with its solver and helper functions.
@@ -538,7 +555,7 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     dg_dx, dg_dw, de_de = tail(wfull, pvec, x_end, e_raw)
     Bx = _block_diagonal(Jx, fit_jac.sparsity_out(2), M)
     Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
-    return {"g_core": continuity(x_end), "e_read": readings(e_raw),
+    return {"g_core": continuity(x_end), "e_read": readings(e_raw), "e_raw": e_raw,
             "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A))}
 
 
@@ -718,6 +735,12 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         lam_g = ca.MX.sym("lam_g", g.shape[0])
         if lifted_residuals:
             H = ca.triu(sig * ca.diagcat(ca.mtimes(J_prior.T, J_prior), ca.MX.eye(n_read)))
+        elif settings.robust == "huber":
+            # the readings' rows weighed as IRLS weighs them, not as the kernel root's Gauss-Newton does
+            # (`irls_row_scale`); the objective, its gradient and the optimum are the same
+            s_rows = irls_row_scale(ca.vec(d["e_raw"]) / P["sigma"], P["huber"])
+            Jw = ca.vertcat(ca.mtimes(ca.diag(s_rows), d["J_read"]), J_prior)
+            H = ca.triu(sig * ca.mtimes(Jw.T, Jw))
         else:
             H = ca.triu(sig * ca.mtimes(J.T, J))
         opts["hess_lag"] = ca.Function("nlp_hess_l", [x_nlp, pvec, sig, lam_g], [H],

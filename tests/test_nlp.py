@@ -214,10 +214,18 @@ def test_the_solvers_derivatives_are_casadis_own(short_case, knotted, panels, fi
     np.testing.assert_allclose(g_h, g_ad, rtol=0, atol=1e-12)
     np.testing.assert_allclose(J_h, J_ad, rtol=1e-9, atol=1e-9 * np.abs(J_ad).max())
     if not lifted:
-        # the Gauss-Newton Hessian: JᵀJ of the stacked residuals E, whose Jacobian is CasADi's
-        J_E = np.array(ca.Function("ad_E", [x, pv], [ca.jacobian(prob.symbols["E"], x)])(xv, p))
+        # the Gauss-Newton Hessian: JᵀWJ of the stacked residuals E, whose Jacobian is CasADi's, with the
+        # readings' rows weighed as IRLS weighs them (`nlp.irls_row_scale`): W = 2a / (1 + a), where
+        # a = sqrt(1 + (r/δ)²) = 1 + e²/(2δ²) from the kernel root e itself; 1 on the priors' rows
+        E_fn = ca.Function("ad_E", [x, pv], [ca.jacobian(prob.symbols["E"], x), prob.symbols["E"]])
+        J_E, E = (np.array(v) for v in E_fn(xv, p))
+        n_read = layout.M * layout.S
+        a = 1.0 + E.ravel()[:n_read] ** 2 / (2.0 * settings.huber_threshold ** 2)
+        W = np.ones(len(E))
+        W[:n_read] = 2.0 * a / (1.0 + a)
+        assert W.max() > 1.01                    # the perturbed start holds readings beyond the threshold
         H = np.array(prob.solver.get_function("nlp_hess_l")(xv, p, 1.0, np.zeros(jac_g.size1_out(0))))
-        np.testing.assert_allclose(H, np.triu(J_E.T @ J_E), rtol=1e-9, atol=1e-9 * np.abs(H).max())
+        np.testing.assert_allclose(H, np.triu(J_E.T @ (W[:, None] * J_E)), rtol=1e-9, atol=1e-9 * np.abs(H).max())
 
 
 def _knotted_400s(short_case, perturbation, seed):
@@ -541,6 +549,24 @@ def test_the_robust_kernel_is_accurate_and_smooth_at_tiny_residuals():
         assert e == pytest.approx(direct, rel=1e-10)
         h = 1e-6 * max(1.0, abs(x))
         assert de == pytest.approx((float(f(x + h)[0]) - float(f(x - h)[0])) / (2 * h), rel=1e-6)
+
+
+def test_the_irls_rows_weigh_each_reading_by_the_kernels_psi_over_r():
+    """`irls_row_scale` s(r): a reading's Gauss-Newton weight (de/dr)² times s² is ψ(r)/r (ψ = dρ/dr,
+    ρ = ½ e²), the weight of iteratively reweighted least squares, by finite differences of the kernel:
+    1 for an inlier, (de/dr)² x 2 far beyond the threshold."""
+    r = ca.SX.sym("r")
+    delta = 3.0
+    f = ca.Function("k", [r], [nlp._pseudo_huber_root(r, delta), nlp.irls_row_scale(r, delta)])
+    for x in (-400.0, -12.0, -3.0, -0.2, 0.7, 3.0, 9.0, 60.0, 2000.0):
+        h = 1e-5 * max(1.0, abs(x))
+        e_p, e_m = float(f(x + h)[0]), float(f(x - h)[0])
+        de = (e_p - e_m) / (2 * h)
+        psi = (0.5 * e_p ** 2 - 0.5 * e_m ** 2) / (2 * h)
+        s = float(f(x)[1])
+        assert de ** 2 * s ** 2 == pytest.approx(psi / x, rel=1e-6)
+    assert float(f(1e-3)[1]) == pytest.approx(1.0, abs=1e-6)
+    assert float(f(1e6)[1]) == pytest.approx(np.sqrt(2.0), rel=1e-4)
 
 
 def test_a_fit_with_invalid_numbers_is_the_worst_not_one_that_passes_every_limit():
