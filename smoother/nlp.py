@@ -652,8 +652,11 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     x_end, e_raw = F(*args)
     xs = F_slots(*args)
 
+    def normalised(e_raw):                  # the readings' residuals in units of their sigma
+        return ca.vec(e_raw) / P["sigma"]
+
     def readings(e_raw):
-        r_norm = ca.vec(e_raw) / P["sigma"]
+        r_norm = normalised(e_raw)
         return _pseudo_huber_root(r_norm, P["huber"]) if settings.robust == "huber" else r_norm
 
     g_norm = ca.sumsqr(X[:4, 0]) - 1.0
@@ -738,7 +741,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         elif settings.robust == "huber":
             # the readings' rows weighed as IRLS weighs them, not as the kernel root's Gauss-Newton does
             # (`irls_row_scale`); the objective, its gradient and the optimum are the same
-            s_rows = irls_row_scale(ca.vec(d["e_raw"]) / P["sigma"], P["huber"])
+            s_rows = irls_row_scale(normalised(d["e_raw"]), P["huber"])
             Jw = ca.vertcat(ca.mtimes(ca.diag(s_rows), d["J_read"]), J_prior)
             H = ca.triu(sig * ca.mtimes(Jw.T, Jw))
         else:
