@@ -405,17 +405,32 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
         es.append(w[s] * (y[s] - yhat))
     args = [x0, m, tau, k, c, h, b, r, bs, oh, y, w, cx, cf, d, sun, lit, fe]
     din = ca.vertcat(*(args[i] for i in _DIFF_ARGS))
+    e = ca.vertcat(*es)
     if jacobian == "slots":
         # the outputs (x_end, e, vec xs) and their Jacobian with respect to the differentiable inputs
-        # (x0, m, tau, k, c, d, fe): one dense block per interval
-        outs = ca.vertcat(x, ca.vertcat(*es), ca.vec(xs))
+        # (x0, m, tau, k, c, d, fe): one dense block per interval.  CasADi's own choice (forward: 7 + 8 S
+        # rows against 20-38 inputs) took 0.6-0.8x the work of `_jacobians`' rows beside forward ones for xs
+        outs = ca.vertcat(x, e, ca.vec(xs))
         return (ca.Function("interval_jac", args, [outs, ca.jacobian(outs, din)]),)
     if jacobian == "fit":
-        e = ca.vertcat(*es)
-        return (ca.Function("interval_fit_jac", args, [x, e, ca.jacobian(x, din), ca.jacobian(e, din)]),)
+        return (ca.Function("interval_fit_jac", args, [x, e, *_jacobians(x, e, din)]),)
     fit = ca.Function("interval", args, [x, ca.vertcat(*es)])
     slots = ca.Function("interval_slots", args, [xs])
     return fit, slots
+
+
+_FORWARD = {"allow_reverse": False}
+_REVERSE = {"allow_forward": False}
+
+
+def _jacobians(x_end, e, din) -> tuple:
+    """The Jacobians of an interval's end state and residuals with respect to its differentiable inputs.
+
+    Reverse mode for x_end (7 rows against 20 inputs, more with faces), and for e when it has fewer rows
+    than there are inputs; CasADi's own choice took forward mode for both, ~1.6x the work with six faces.
+    """
+    return (ca.jacobian(x_end, din, _REVERSE),
+            ca.jacobian(e, din, _REVERSE if e.shape[0] < din.shape[0] else _FORWARD))
 
 
 def eval_threads() -> int:
