@@ -1189,8 +1189,22 @@ def covariance_root(sol: Solution) -> np.ndarray:
     """
     if sol.root is None:
         lin = linearisation(sol)
-        sol.root = lin["Z"] @ _inverse_root(lin["N"])
+        sol.root = _null_space_product(lin["Z"], lin["dep"], _inverse_root(lin["N"]))
     return sol.root
+
+
+def _null_space_product(Z: np.ndarray, dep: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Z R for a `_reduced` basis Z (n_w, r) and R (r, r): Z's free rows are the identity's, in order, so
+    only its dependent rows are multiplied, by a triangular product when R is upper triangular (the
+    Cholesky path of `_inverse_root`): ~a quarter of the flops of Z @ R, the same numbers to rounding."""
+    free = np.setdiff1d(np.arange(Z.shape[0]), dep)
+    out = np.empty((Z.shape[0], R.shape[1]))
+    out[free] = R
+    if not np.any(np.tril(R, -1)):
+        out[dep] = scipy.linalg.blas.dtrmm(1.0, R, Z[dep], side=1, lower=0)
+    else:
+        out[dep] = Z[dep] @ R
+    return out
 
 
 def linearisation(sol: Solution) -> dict:
