@@ -552,7 +552,7 @@ def _block_diagonal(mapped: ca.MX, block: ca.Sparsity, M: int) -> ca.MX:
 
 
 def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: list, continuity,
-                        readings) -> dict:
+                        readings, cached: bool = False) -> dict:
     """The constraints' Jacobian and the readings' residual Jacobian with respect to wfull, for IPOPT.
 
     Assembled from each interval's own SX Jacobian (mapped) instead of CasADi's MX Jacobian through
@@ -564,6 +564,8 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     """
     fit_jac, = _interval_functions(*shape, jacobian="fit")
     mapped = fit_jac.map(M, "thread", threads) if threads > 1 else fit_jac.map(M)
+    if cached:
+        mapped = _LastCall("interval_fit_jac_last", mapped)
     x_end, e_raw, Jx, Je = mapped(*args)
     _, A = _input_jacobian(args, wfull)
     tail = _tail_function("solver_tail", M, int(e_raw.shape[0]), wfull, pvec, continuity, readings)
@@ -571,7 +573,43 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     Bx = _block_diagonal(Jx, fit_jac.sparsity_out(2), M)
     Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
     return {"g_core": continuity(x_end), "e_read": readings(e_raw), "e_raw": e_raw,
-            "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A))}
+            "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A)),
+            "keep": mapped}
+
+
+class _LastCall(ca.Callback):
+    """A numeric function that keeps its last inputs and outputs and answers a repeated call from them.
+
+    IPOPT asks for the constraints' Jacobian and then the Gauss-Newton Hessian at the same point every
+    iteration; both are made of the intervals' Jacobians (`_solver_derivatives`), which cost most of an
+    evaluation: shared through one of these, the Hessian's evaluation does not compute them again.
+    The inputs are compared exactly, so an answer is always the function's at the inputs given.
+    """
+
+    def __init__(self, name: str, f: ca.Function):
+        ca.Callback.__init__(self)
+        self.f, self.last_in, self.last_out, self.hits = f, None, None, 0
+        self.construct(name, {})
+
+    def get_n_in(self):
+        return self.f.n_in()
+
+    def get_n_out(self):
+        return self.f.n_out()
+
+    def get_sparsity_in(self, i):
+        return self.f.sparsity_in(i)
+
+    def get_sparsity_out(self, i):
+        return self.f.sparsity_out(i)
+
+    def eval(self, arg):
+        ins = [np.array(a.nonzeros()) for a in arg]
+        if self.last_in is not None and all(np.array_equal(a, b) for a, b in zip(ins, self.last_in)):
+            self.hits += 1
+            return self.last_out
+        self.last_in, self.last_out = ins, self.f.call(list(arg))
+        return self.last_out
 
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
@@ -737,7 +775,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
                      "ipopt.acceptable_constr_viol_tol": 1e-6,
                      "ipopt.acceptable_obj_change_tol": OBJ_CHANGE_STOP / max(1.0, 0.5 * n_read)})
     J_prior = ca.jacobian(E_prior, wfull)          # constant: the priors are linear
-    d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings)
+    d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings,
+                            cached=not lifted_residuals)
     if lifted_residuals:
         jac_g = ca.vertcat(ca.horzcat(d["G_core"], ca.MX(d["G_core"].shape[0], n_read)),
                            ca.horzcat(ca.jacobian(g_lift, wfull), ca.MX(int(g_lift.shape[0]), n_read)),
@@ -787,7 +826,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         # and how the constraints and the residuals are made of the intervals' outputs
         symbols={"lin": ((inertia, S, n_steps, normals), M, S, threads, wfull, pvec, args, continuity, readings,
                          E_prior, wvec, wfull_of_w),
-                 "nlp": nlp, "E": E},
+                 "nlp": nlp, "E": E, "last_call": d["keep"]},
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0

@@ -224,8 +224,22 @@ def test_the_solvers_derivatives_are_casadis_own(short_case, knotted, panels, fi
         W = np.ones(len(E))
         W[:n_read] = 2.0 * a / (1.0 + a)
         assert W.max() > 1.01                    # the perturbed start holds readings beyond the threshold
-        H = np.array(prob.solver.get_function("nlp_hess_l")(xv, p, 1.0, np.zeros(jac_g.size1_out(0))))
+        hess = prob.solver.get_function("nlp_hess_l")
+        last = prob.symbols["last_call"]
+        hits = last.hits
+        H = np.array(hess(xv, p, 1.0, np.zeros(jac_g.size1_out(0))))
+        assert last.hits == hits + 1             # the intervals' Jacobians of jac_g's evaluation at xv, reused
         np.testing.assert_allclose(H, np.triu(J_E.T @ (W[:, None] * J_E)), rtol=1e-9, atol=1e-9 * np.abs(H).max())
+        # at another point the Hessian is that point's, not the kept evaluation's
+        xv2 = xv + 1e-3 * rng.standard_normal(x.shape[0])
+        J_E2, E2 = (np.array(v) for v in E_fn(xv2, p))
+        a2 = 1.0 + E2.ravel()[:n_read] ** 2 / (2.0 * settings.huber_threshold ** 2)
+        W[:n_read] = 2.0 * a2 / (1.0 + a2)
+        H2 = np.array(hess(xv2, p, 1.0, np.zeros(jac_g.size1_out(0))))
+        assert last.hits == hits + 1
+        np.testing.assert_allclose(H2, np.triu(J_E2.T @ (W[:, None] * J_E2)), rtol=1e-9,
+                                   atol=1e-9 * np.abs(H2).max())
+        assert np.abs(H2 - H).max() > 1e-6 * np.abs(H).max()
 
 
 def _knotted_400s(short_case, perturbation, seed):
