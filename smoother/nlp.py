@@ -786,6 +786,13 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         jac_g = ca.vertcat(d["G_core"], ca.jacobian(g_lift, wfull))
         g_d = ca.vertcat(d["g_core"], g_lift)
         J = ca.vertcat(d["J_read"], J_prior)
+        # the objective's gradient JᵀE from the same intervals' Jacobians (`_LastCall`: IPOPT asks for it at
+        # each new point before the constraints' Jacobian and the Hessian), not CasADi's reverse sweep of f
+        E_d = ca.vertcat(d["e_read"], E_prior)
+        # (dense: IPOPT's interface copies the output's nonzeros as the whole gradient)
+        opts["grad_f"] = ca.Function("nlp_grad_f", [x_nlp, pvec],
+                                     [0.5 * ca.sumsqr(E_d), ca.densify(ca.mtimes(J.T, E_d))], ["x", "p"],
+                                     ["f", "grad_f_x"])
     opts["jac_g"] = ca.Function("nlp_jac_g", [x_nlp, pvec], [g_d, jac_g], ["x", "p"], ["g", "jac_g_x"])
     if settings.hessian == "gauss-newton":
         sig = ca.MX.sym("lam_f")

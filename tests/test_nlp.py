@@ -214,6 +214,14 @@ def test_the_solvers_derivatives_are_casadis_own(short_case, knotted, panels, fi
     np.testing.assert_allclose(g_h, g_ad, rtol=0, atol=1e-12)
     np.testing.assert_allclose(J_h, J_ad, rtol=1e-9, atol=1e-9 * np.abs(J_ad).max())
     if not lifted:
+        # the objective's gradient, from the same intervals' Jacobians
+        grad_ad = ca.Function("ad_grad", [x, pv], [sym["f"], ca.gradient(sym["f"], x)])
+        f_ad, gr_ad = (np.array(v) for v in grad_ad(xv, p))
+        grad_f = prob.solver.get_function("nlp_grad_f")
+        assert grad_f.sparsity_out(1).is_dense()          # IPOPT takes the output's nonzeros as the gradient
+        f_h, gr_h = (np.array(v) for v in grad_f(xv, p))
+        np.testing.assert_allclose(f_h, f_ad, rtol=1e-12)
+        np.testing.assert_allclose(gr_h, gr_ad, rtol=1e-9, atol=1e-9 * np.abs(gr_ad).max())
         # the Gauss-Newton Hessian: JᵀWJ of the stacked residuals E, whose Jacobian is CasADi's, with the
         # readings' rows weighed as IRLS weighs them (`nlp.irls_row_scale`): W = 2a / (1 + a), where
         # a = sqrt(1 + (r/δ)²) = 1 + e²/(2δ²) from the kernel root e itself; 1 on the priors' rows
