@@ -1723,7 +1723,9 @@ def _dipole_with_faces(sol: Solution, root: np.ndarray, arc: Arc, t_s: np.ndarra
             cols.append(ix["Md"].start + 3 * np.arange(W.shape[1]) + a)
             A.append(W)
         cols, A = np.concatenate(cols), np.hstack(A) * M_SCALE_AM2
-        sig[:, a] = np.sqrt(np.sum((A @ root[cols]) ** 2, axis=1))
+        Rc = root[cols]
+        C = Rc @ Rc.T                 # their covariance (c, c) first: R c² flops, against R c r for A Rc
+        sig[:, a] = np.sqrt(np.maximum(np.sum((A @ C) * A, axis=1), 0.0))
     idd = ix["D"]
     faces = {"normals_body": normals.tolist(), "value": sol.d_faces.tolist(),
              "sigma": (np.sqrt(np.sum(root[idd] ** 2, axis=1)) * M_SCALE_AM2).reshape(-1, 3).tolist()}
