@@ -580,9 +580,9 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
 class _LastCall(ca.Callback):
     """A numeric function that keeps its last inputs and outputs and answers a repeated call from them.
 
-    IPOPT asks for the constraints' Jacobian and then the Gauss-Newton Hessian at the same point every
-    iteration; both are made of the intervals' Jacobians (`_solver_derivatives`), which cost most of an
-    evaluation: shared through one of these, the Hessian's evaluation does not compute them again.
+    IPOPT asks for the objective's gradient, the constraints' Jacobian and the Gauss-Newton Hessian at the
+    same point every iteration; all three are made of the intervals' Jacobians (`_solver_derivatives`),
+    which cost most of an evaluation: shared through one of these, they are computed once a point.
     The inputs are compared exactly, so an answer is always the function's at the inputs given.
     """
 
