@@ -243,7 +243,9 @@ def test_a_search_whose_candidates_are_one_wrong_valley_is_done_again(tmp_path):
     assert est.success, est.status
     repeats = [a["stages"][-1]["repeats"] for a in est.stats["attempts"] if "repeats" in a["stages"][-1]]
     assert repeats and repeats[0]["start"] == "seed candidate 0", est.stats["events"]
-    assert len(est.stats["attempts"]) <= 4
+    # the seeds' starts (the answer's turned second opinions, asked for since 5060719 of an answer found
+    # after failed starts, are attempts too, labelled "turned ...")
+    assert len([a for a in est.stats["attempts"] if not str(a["candidate"]).startswith("turned")]) <= 4
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
 
@@ -265,14 +267,26 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
 
 
 @pytest.mark.slow
-def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter():
-    """The shipped flare case: the 1920-s stage started from the 960-s stage's open-loop propagation ran
-    to its iteration limit (60, robust chi2/n 2.4); started again from the filter run on from the 960-s
-    stage it converges, and the arc ends where it ended before the rescue existed (0.268 deg RMS)."""
+def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter(monkeypatch):
+    """The shipped flare case, its 1920-s stage (random walks) started from the 960-s stage's open-loop
+    propagation and stopped unfinished (the propagated solve held to 2 iterations: Maximum_Iterations_Exceeded):
+    started again from the filter run on from the 960-s stage it converges, is kept, and the arc ends where it
+    ends without the failure (0.268 deg RMS).  Until the IRLS-weighted Hessian (8a340af) the flare case failed so
+    by itself (60 iterations, robust chi2/n 2.4); since then it converges from the propagation, so the failure
+    is made here."""
     from pathlib import Path
 
     case = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
     arc, truth = build_arc(case), read_truth(case.folder / "truth.csv")
+    real_solve, calls = sm.solve, []
+
+    def solve(sub, inertia, st, model, init, sigma, **kw):
+        calls.append(round(sub.duration_s))
+        if calls[-1] >= 1900 and calls.count(calls[-1]) == 1 and sub.duration_s < arc.duration_s - 1.0:
+            st = dataclasses.replace(st, max_iter=2)             # the propagated start's solve, unfinished
+        return real_solve(sub, inertia, st, model, init, sigma, **kw)
+
+    monkeypatch.setattr(sm, "solve", solve)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
     rescued = [s for a in est.stats["attempts"] for s in a["stages"] if "filter_rescue" in s]
@@ -285,24 +299,23 @@ def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter():
 
 @pytest.mark.slow
 def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
-    """Global-convergence draw 37 (|ω| 0.26 deg/s, 1 h, model-consistent): the first start's fit is weakly
-    determined about the field, so a second start is asked for, and the arc ends at the truth.  The path
-    follows the rounding of the numpy release (an ill-conditioned slow rotator): in the venv of 2026-12-16 the first
-    start converged 75 deg off with the random walks at robust chi2/n 0.92 and the second fitted the rigid
-    model to white noise at the truth, flagged ambiguous; with numpy 2.4.6 the first start is in the truth's
-    basin (0.31 deg, the faces model), the second abandoned, no turned start white.  Either way: the second
-    opinion, then within 0.5 deg, and an ambiguity flag only with a white fit far away."""
-    case, arc, truth = _global_convergence_draw(tmp_path, 37)
+    """Global-convergence draw 40 (|ω| 0.09 deg/s, 1 h, model-consistent): the first start's fit is weakly
+    determined about the field (12 % of the readings above 1 deg about their weakest axis), so a second start
+    is asked for, and the arc ends within 1 deg RMS of the truth (0.51 deg: its readings' limit, where a
+    truth-initialised solve lands too), flagged ambiguous for the white fit ~120 deg away.  Draw 37
+    (0.26 deg/s) was this test's case until the IRLS-weighted Hessian (8a340af): its first start now
+    converges to the truth and is not weakly determined, so it asks for no second opinion."""
+    case, arc, truth = _global_convergence_draw(tmp_path, 40)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
     seeds = [a for a in est.stats["attempts"] if isinstance(a["candidate"], int)]
     assert len(seeds) == 2
-    assert any("second opinion" in e for e in est.stats["events"])
+    assert any("weakly determined" in e and "one more start for a second opinion" in e for e in est.stats["events"])
     assert ("ambiguous" in est.status) == ("ambiguity" in est.stats)
     if "ambiguity" in est.stats:
         assert est.stats["ambiguity"]["rms_deg"] > 30
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
-    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.5
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 1.0
 
 
 @pytest.mark.slow
