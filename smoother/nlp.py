@@ -574,7 +574,7 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
     return {"g_core": continuity(x_end), "e_read": readings(e_raw), "e_raw": e_raw,
             "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A)),
-            "keep": mapped}
+            "last_call": mapped if cached else None}
 
 
 class _LastCall(ca.Callback):
@@ -833,7 +833,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         # and how the constraints and the residuals are made of the intervals' outputs
         symbols={"lin": ((inertia, S, n_steps, normals), M, S, threads, wfull, pvec, args, continuity, readings,
                          E_prior, wvec, wfull_of_w),
-                 "nlp": nlp, "E": E, "last_call": d["keep"]},
+                 "nlp": nlp, "E": E, "last_call": d["last_call"]},   # the Callback kept alive with its problem
         cost_history=history,
     )
     prob.build_s = time.perf_counter() - t0
