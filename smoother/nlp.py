@@ -277,11 +277,10 @@ class _Problem:
         vals, Jb = (np.array(v) for v in L["map"](*ins[:-1]))
         M, S, n_in = L["M"], L["S"], L["n_in"]
         n_out = 7 + 8 * S
-        rows = np.arange(n_out)[:, None, None] + n_out * np.arange(M)[None, None, :]
-        cols = np.arange(n_in)[None, :, None] + n_in * np.arange(M)[None, None, :]
-        block = sp.csr_matrix((Jb.reshape(n_out, M, n_in).transpose(0, 2, 1).ravel(),
-                               (np.broadcast_to(rows, (n_out, n_in, M)).ravel(),
-                                np.broadcast_to(cols, (n_out, n_in, M)).ravel())), shape=(n_out * M, n_in * M))
+        # block-diagonal: row m n_out + o holds interval m's output o against its inputs m n_in .. m n_in + n_in - 1
+        cols = np.repeat(n_in * np.arange(M), n_out * n_in) + np.tile(np.arange(n_in), n_out * M)
+        block = sp.csr_matrix((Jb.reshape(n_out, M, n_in).transpose(1, 0, 2).ravel(), cols,
+                               np.arange(0, n_out * M * n_in + 1, n_in)), shape=(n_out * M, n_in * M))
         out = (block @ A).tocsr()                          # d (x_end, e, vec xs) per interval / d wfull
         first = n_out * np.arange(M)[:, None]
         x_end = vals[:7]
@@ -552,7 +551,7 @@ def _block_diagonal(mapped: ca.MX, block: ca.Sparsity, M: int) -> ca.MX:
 
 
 def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: list, continuity,
-                        readings, cached: bool = False) -> dict:
+                        readings) -> dict:
     """The constraints' Jacobian and the readings' residual Jacobian with respect to wfull, for IPOPT.
 
     Assembled from each interval's own SX Jacobian (mapped) instead of CasADi's MX Jacobian through
@@ -564,8 +563,7 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     """
     fit_jac, = _interval_functions(*shape, jacobian="fit")
     mapped = fit_jac.map(M, "thread", threads) if threads > 1 else fit_jac.map(M)
-    if cached:
-        mapped = _LastCall("interval_fit_jac_last", mapped)
+    mapped = _LastCall("interval_fit_jac_last", mapped)
     x_end, e_raw, Jx, Je = mapped(*args)
     _, A = _input_jacobian(args, wfull)
     tail = _tail_function("solver_tail", M, int(e_raw.shape[0]), wfull, pvec, continuity, readings)
@@ -574,7 +572,7 @@ def _solver_derivatives(shape: tuple, M: int, threads: int, wfull, pvec, args: l
     Be = _block_diagonal(Je, fit_jac.sparsity_out(3), M)
     return {"g_core": continuity(x_end), "e_read": readings(e_raw), "e_raw": e_raw,
             "G_core": ca.mtimes(dg_dx, ca.mtimes(Bx, A)) + dg_dw, "J_read": ca.mtimes(de_de, ca.mtimes(Be, A)),
-            "last_call": mapped if cached else None}
+            "last_call": mapped}
 
 
 class _LastCall(ca.Callback):
@@ -583,7 +581,8 @@ class _LastCall(ca.Callback):
     IPOPT asks for the objective's gradient, the constraints' Jacobian and the Gauss-Newton Hessian at the
     same point every iteration; all three are made of the intervals' Jacobians (`_solver_derivatives`),
     which cost most of an evaluation: shared through one of these, they are computed once a point.
-    The inputs are compared exactly, so an answer is always the function's at the inputs given.
+    The lifted (warm) formulation's constraint Jacobian alone holds them, and IPOPT asks for it twice at
+    one point of every solve (a window's 5 evaluations -> 4).  The inputs are compared exactly, so an answer is always the function's at the inputs given.
     """
 
     def __init__(self, name: str, f: ca.Function):
@@ -775,8 +774,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
                      "ipopt.acceptable_constr_viol_tol": 1e-6,
                      "ipopt.acceptable_obj_change_tol": OBJ_CHANGE_STOP / max(1.0, 0.5 * n_read)})
     J_prior = ca.jacobian(E_prior, wfull)          # constant: the priors are linear
-    d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings,
-                            cached=not lifted_residuals)
+    d = _solver_derivatives((inertia, S, n_steps, normals), M, threads, wfull, pvec, args, continuity, readings)
     if lifted_residuals:
         jac_g = ca.vertcat(ca.horzcat(d["G_core"], ca.MX(d["G_core"].shape[0], n_read)),
                            ca.horzcat(ca.jacobian(g_lift, wfull), ca.MX(int(g_lift.shape[0]), n_read)),
@@ -1179,7 +1177,11 @@ def _reduced(prob: _Problem, w: np.ndarray, G: sp.spmatrix) -> tuple[np.ndarray,
     bidiagonal with -I on its diagonal and nonsingular.  The free unknowns
     (the first state's other components, k, offsets, dipole, torques, faces, field-error knots)
     number r = n_w - n_g, a few hundred at most, against n_w + n_g for the
-    KKT system.
+    KKT system.  Z's dependent rows are the sensitivities of the nodes to the
+    free unknowns, found node after node (`_node_sensitivities`); a node does
+    not depend on the torques and knots after it, and those entries of Z are
+    exactly zero (an LU solve left rounding noise of 1e-17 in them, which hid
+    that structure from `_information`).
     """
     ix = prob.index["X"]
     q0 = ix.start + int(np.argmax(np.abs(w[ix.start:ix.start + 4])))
@@ -1189,8 +1191,86 @@ def _reduced(prob: _Problem, w: np.ndarray, G: sp.spmatrix) -> tuple[np.ndarray,
     lu = spla.splu(G[:, dep].tocsc())
     Z = np.zeros((prob.n_w, len(free)))
     Z[free, np.arange(len(free))] = 1.0
-    Z[dep] = -lu.solve(G[:, free].toarray())
+    if not _node_sensitivities(Z, G, ix, q0, free):
+        Z[dep] = -lu.solve(G[:, free].toarray())
     return Z, lu, dep
+
+
+def _node_sensitivities(Z: np.ndarray, G: sp.csc_matrix, ix: slice, q0: int, free: np.ndarray) -> bool:
+    """Fill Z's dependent rows by the continuity constraints' recursion; False (Z untouched) when G is not
+    shaped as `_build` makes it: rows 7m .. 7m+6 the continuity of node m+1, Φₘ on node m and exactly -I
+    on node m+1 (``W⁻¹ x_end - X[:, m+1]``), the last row the first quaternion's norm.
+
+    With G Z = 0: the norm row gives the first quaternion's dependent component, then node by node
+    Z[x_{m+1}] = Φₘ Z[x_m] + Bₘ (Bₘ: the continuity rows' columns of the other unknowns, all free).
+    What an LU solve of the bidiagonal system computes, in the order that keeps the zeros exact.
+    """
+    M = (ix.stop - ix.start) // 7 - 1
+    r = Z.shape[1]
+    if G.shape[0] != 7 * M + 1 or M < 1:
+        return False
+    col = np.full(G.shape[1], -1)
+    col[free] = np.arange(r)
+    is_x = np.zeros(G.shape[1], dtype=bool)
+    is_x[ix] = True
+    Gx = sp.coo_matrix(G[:7 * M, ix])                     # the continuity rows on the nodes
+    blk_r, blk_c = Gx.row // 7, Gx.col // 7
+    own, nxt = blk_c == blk_r, blk_c == blk_r + 1
+    if not np.all(own | nxt) or nxt.sum() != 7 * M or not np.all(
+            (Gx.data[nxt] == -1.0) & (Gx.row[nxt] % 7 == Gx.col[nxt] % 7)):
+        return False
+    norm = G[7 * M].tocoo()
+    if np.any(~is_x[norm.col]) or np.any(norm.col >= ix.start + 4) or q0 not in norm.col:
+        return False
+    piv = norm.data[norm.col == q0][0]
+    others = norm.col != q0
+    Z[q0] = 0.0
+    Z[q0, col[norm.col[others]]] = -norm.data[others] / piv
+    Phi = np.zeros((M, 7, 7))
+    Phi[blk_r[own], Gx.row[own] % 7, Gx.col[own] % 7] = Gx.data[own]
+    B = np.zeros((7 * M, r))
+    rest = np.flatnonzero(~is_x)
+    B[:, col[rest]] = G[:7 * M, rest].toarray()
+    ZX = Z[ix].reshape(M + 1, 7, r)                       # a view: the nodes' rows of Z
+    for m in range(M):
+        ZX[m + 1] = Phi[m] @ ZX[m] + B[7 * m:7 * m + 7]
+    return True
+
+
+#: Rows of J per product in `_information`: long enough for BLAS, short enough that a block's columns follow
+#: the arc (a 5400-s window, 1 BLAS thread: the full product 0.72 s, blocks of 512 rows 0.27 s, of 2048 0.39 s).
+INFORMATION_BLOCK_ROWS = 512
+
+
+def _information(J: sp.csr_matrix, Z: np.ndarray) -> np.ndarray:
+    """N = (J Z)ᵀ (J Z), block of rows by block, each on the columns its rows touch.
+
+    A reading depends on its interval's node and parameters, and a node on the
+    torques and dipole knots before it only, so a block of early readings has
+    most of J Z's columns exactly zero; the same sum as the full product, less
+    its products of zeros (the same N to rounding).  A block's columns are a
+    few contiguous runs (the first state, the knots near it, the torques and
+    knots so far), added into N run by run.
+    """
+    r = Z.shape[1]
+    N = np.zeros((r, r))
+    nz = Z != 0.0
+    for a in range(0, J.shape[0], INFORMATION_BLOCK_ROWS):
+        Jb = J[a:a + INFORMATION_BLOCK_ROWS]
+        touched = np.unique(Jb.indices)
+        cols = np.flatnonzero(np.any(nz[touched], axis=0))
+        if len(cols) == 0:
+            continue
+        Jt = sp.csr_matrix((Jb.data, np.searchsorted(touched, Jb.indices), Jb.indptr),
+                           shape=(Jb.shape[0], len(touched)))
+        Bb = np.asarray(Jt @ Z[np.ix_(touched, cols)])
+        P = Bb.T @ Bb
+        cut = np.flatnonzero(np.diff(cols) != 1) + 1
+        runs = [(i, j, cols[i]) for i, j in zip(np.r_[0, cut], np.r_[cut, len(cols)])]
+        for i1, j1, c1 in runs:
+            for i2, j2, c2 in runs:
+                N[c1:c1 + j1 - i1, c2:c2 + j2 - i2] += P[i1:j1, i2:j2]
+    return N
 
 
 def _inverse_root(N: np.ndarray) -> np.ndarray:
@@ -1266,8 +1346,7 @@ def linearisation(sol: Solution) -> dict:
         J, G, Jx = prob.linear_jacobians(sol.w_opt, sol.p_val)
         Z, lu, dep = _reduced(prob, sol.w_opt, G)
         _, E = prob.residual_fn(sol.w_opt, sol.p_val)
-        JZ = np.asarray(J @ Z)
-        sol.linear.update(J=J, Jx=Jx, Z=Z, lu=lu, dep=dep, E=np.asarray(E).ravel(), N=JZ.T @ JZ,
+        sol.linear.update(J=J, Jx=Jx, Z=Z, lu=lu, dep=dep, E=np.asarray(E).ravel(), N=_information(J, Z),
                           g=np.asarray(prob.g_fn(sol.w_opt, sol.p_val)).ravel())
     return sol.linear
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from smoother import attitude as att
 from smoother import dynamics as dyn
@@ -213,6 +214,10 @@ def test_the_solvers_derivatives_are_casadis_own(short_case, knotted, panels, fi
     g_h, J_h = (np.array(v) for v in jac_g(xv, p))
     np.testing.assert_allclose(g_h, g_ad, rtol=0, atol=1e-12)
     np.testing.assert_allclose(J_h, J_ad, rtol=1e-9, atol=1e-9 * np.abs(J_ad).max())
+    # asked again at the same point (as IPOPT does once a solve), the intervals' Jacobians are the kept ones
+    hits = prob.symbols["last_call"].hits
+    np.testing.assert_array_equal(np.array(jac_g(xv, p)[1]), J_h)
+    assert prob.symbols["last_call"].hits == hits + 1
     if not lifted:
         # the objective's gradient, from the same intervals' Jacobians
         grad_ad = ca.Function("ad_grad", [x, pv], [sym["f"], ca.gradient(sym["f"], x)])
@@ -429,6 +434,37 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
     mean = A @ (sol.w_opt + step[:, 0])
     mean[:4] /= np.linalg.norm(mean[:4])
     assert np.max(np.abs(prior.mean - mean) / dz) < 1e-6
+
+
+def test_the_null_space_basis_is_the_lu_solve_with_the_later_torques_exactly_zero(short_case):
+    """Z by the nodes' recursion: the LU solve's basis to rounding, G Z = 0, a node's rows exactly zero on
+    the torques of the intervals after it; the information by row blocks is the full product's."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 400.0)
+    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
+    layout = _layout(arc, truth, settings)
+    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
+    sol = nlp.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
+                    _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    prob = sol.problem
+    J, G, _ = prob.linear_jacobians(sol.w_opt, sol.p_val)
+    Z, lu, dep = nlp._reduced(prob, sol.w_opt, G)
+    free = np.setdiff1d(np.arange(prob.n_w), dep)
+    Z_lu = np.zeros_like(Z)
+    Z_lu[free, np.arange(len(free))] = 1.0
+    Z_lu[dep] = -lu.solve(sp.csc_matrix(G)[:, free].toarray())
+    assert np.abs(Z - Z_lu).max() < 1e-12 * np.abs(Z).max()
+    assert np.abs(G @ Z).max() < 1e-12 * np.abs(Z).max()
+    ix, it = prob.index["X"], prob.index["T"]
+    col = {w: c for c, w in enumerate(free)}
+    for m in (1, layout.M // 2, layout.M - 1):          # node m: torques of intervals m, m + 1, ... not yet
+        node = np.arange(ix.start + 7 * m, ix.start + 7 * m + 7)
+        later = [col[w] for w in range(it.start + 3 * m, it.stop)]
+        earlier = [col[w] for w in range(it.start, it.start + 3 * m)]
+        assert np.all(Z[np.ix_(node, later)] == 0.0) and np.any(Z[np.ix_(node, earlier)] != 0.0)
+    JZ = np.asarray(J @ Z)
+    N = nlp._information(sp.csr_matrix(J), Z)
+    assert np.abs(N - JZ.T @ JZ).max() < 1e-13 * np.abs(N).max()
 
 
 @pytest.mark.parametrize("key, value", [("shooting_interval_s", 0.0), ("shooting_interval_s", -5.0),
