@@ -978,6 +978,7 @@ class Solution:
     root: np.ndarray | None = field(default=None, repr=False)     # `covariance_root`, once computed
     linear: dict = field(default_factory=dict, repr=False)         # `linearisation`, once computed
     slot_cov: tuple | None = field(default=None, repr=False)       # `slot_covariances` of `root`, once computed
+    arrivals: dict = field(default_factory=dict, repr=False)       # `arrival_prior` by node time, once computed
 
     @property
     def k_ref(self) -> float:
@@ -1712,8 +1713,16 @@ def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     one Gauss-Newton step of the constrained problem gives the filtered mean,
     and the top-left block of the KKT inverse its covariance (Bard 1974),
     both computed in the constraints' null space (`_reduced`).
-    Returns the `Prior` and the covariance (`z0_size`, same) of z in physical units.
+    Returns the `Prior` and the covariance (`z0_size`, same) of z in physical units; kept on the
+    solution by ``t_s`` (`windows.solve_window` computes the next window's beside its own covariances).
     """
+    key = float(t_s)
+    if key not in sol.arrivals:
+        sol.arrivals[key] = _arrival_prior(sol, key)
+    return sol.arrivals[key]
+
+
+def _arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     prob = sol.problem
     late = (sol.layout.slot_t_s >= t_s - 1e-9).ravel()        # the (S, M) F-order vec = (M, S) C-order
     # with a reading's weight zero its residual and its row of J are exactly zero (e = w (y - ŷ), and the

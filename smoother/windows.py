@@ -308,11 +308,13 @@ def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float
 
 def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: float | None, inertia, settings,
                  seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None,
-                 found=None) -> tuple[nlp.Solution, WindowResult]:
+                 found=None, next_start_s: float | None = None) -> tuple[nlp.Solution, WindowResult]:
     """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch.
 
     ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
-    ``found``: its `smoother.find_solution`, if already run.
+    ``found``: its `smoother.find_solution`, if already run.  ``next_start_s``: the next window's start
+    when it follows this one: its arrival cost (`nlp.arrival_prior`, kept on the solution) is computed
+    in a second thread beside this window's covariances (`_beside`).
     """
     t0 = time.perf_counter()
     sub = arc.slice(w.start_s, w.stop_s)
@@ -394,7 +396,38 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
         record["events"].append({"t_s": w.start_s, "kind": "rejected",
                                  "detail": f"window not accepted ({sol.status}, robust chi2/n {chi2r:.3g}); "
                                            f"its readings are left out of the output"})
+    if accepted and next_start_s is not None:
+        return sol, _beside(lambda: _result(w, sol, sub, sigma, True, record),
+                            lambda: nlp.arrival_prior(sol, next_start_s), sol)
     return sol, _result(w, sol, sub, sigma, bool(accepted), record)
+
+
+_HELPER: list = []
+
+
+def _beside(main, other, sol: nlp.Solution):
+    """``main()``, with ``other()`` run meanwhile in a second thread when `nlp.eval_threads` allows; returns
+    main's result (other's is kept where it keeps it).
+
+    Both read the solution's linearisation, computed first; they share nothing else, so the answers are
+    those of running them one after the other.  Measured on the 24-h case: a window's covariances (~1.6 s)
+    and the next one's arrival cost (~0.24 s) are numpy's and BLAS's work, which release the GIL.
+    """
+    if nlp.eval_threads() < 2:
+        out = main()
+        other()
+        return out
+    from concurrent.futures import ThreadPoolExecutor
+
+    nlp.linearisation(sol)
+    if not _HELPER:
+        _HELPER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="smoother-window"))
+    job = _HELPER[0].submit(other)
+    try:
+        out = main()
+    finally:
+        job.result()
+    return out
 
 
 # --------------------------------------------------------------------------- the run
@@ -631,12 +664,14 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     if done:
         if done[-1].accepted and done[-1].w_opt is not None:
             prev_sol = rebuild_solution(done[-1], arc, inertia, settings, sigma)
-    for w in windows[len(done):]:
+    for n, w in enumerate(windows[len(done):], start=len(done)):
         pred = prev_sol if (not w.first and last is not None and last.accepted) else None
         prev_chi2 = last.record["chi2_robust"] if pred is not None else None
+        follower = windows[n + 1] if n + 1 < len(windows) and not windows[n + 1].first else None
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
                               extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
-                              found=first_found if w is windows[0] else None)
+                              found=first_found if w is windows[0] else None,
+                              next_start_s=follower.start_s if follower is not None and w is not windows[0] else None)
         if w is windows[0]:
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
             if auto:
