@@ -1274,8 +1274,8 @@ def _information(J: sp.csr_matrix, Z: np.ndarray) -> np.ndarray:
     return N
 
 
-def _inverse_root(N: np.ndarray) -> np.ndarray:
-    """R (r, r) with R Rᵀ = N⁻¹, for an information matrix N = AᵀA (r, r).
+def _inverse_root(N: np.ndarray) -> tuple[np.ndarray, bool]:
+    """R (r, r) with R Rᵀ = N⁻¹, for an information matrix N = AᵀA (r, r), and whether R is upper triangular.
 
     N is factored on the scale of its diagonal, A's column norms (Jacobi
     scaling: its condition number drops from ~4e5 to ~2e4 on a 30-min arc,
@@ -1283,24 +1283,30 @@ def _inverse_root(N: np.ndarray) -> np.ndarray:
     instead of 4e-5).  An eigenvalue below 1e-14 of the largest (a direction
     the data do not determine) is raised to that floor: its variance is
     huge, not dropped.  A well-conditioned information (the usual case) takes
-    its Cholesky factor L instead, R = L⁻ᵀ: the same root to rounding, ~5x
-    less work than the eigen-decomposition (docs/design/smoother.md).
+    its Cholesky factor L instead, R = L⁻ᵀ (upper triangular): the same root to rounding, ~5x
+    less work than the eigen-decomposition (docs/design/smoother.md).  The scaled
+    matrix, its factor, the factor's inverse and R share one array (Fortran
+    order, what LAPACK works in): one r x r array beside N instead of four.
     """
     d = np.sqrt(np.maximum(np.diag(N), 0.0))
     d[d == 0.0] = 1.0
-    Ns = N / d[:, None] / d[None, :]
+    Ns = np.empty_like(N, order="F")
+    np.divide(N, d[:, None], out=Ns)
+    Ns /= d[None, :]
     try:
-        L = scipy.linalg.cholesky(Ns, lower=True)
+        L = scipy.linalg.cholesky(Ns, lower=True, overwrite_a=True)
         diag = np.diag(L)
         if diag.min() > 1e-6 * diag.max():            # condition number of N below 1e12
-            Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
+            Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1, overwrite_c=1)
             if info == 0:
-                return Linv.T / d[:, None]
+                R = Linv.T
+                R /= d[:, None]
+                return R, True
     except np.linalg.LinAlgError:
         pass
-    lam, V = np.linalg.eigh(Ns)
+    lam, V = np.linalg.eigh(N / d[:, None] / d[None, :])
     lam = np.maximum(lam, 1e-14 * max(lam.max(), 1e-300))
-    return (V / np.sqrt(lam)) / d[:, None]
+    return (V / np.sqrt(lam)) / d[:, None], False
 
 
 def covariance_root(sol: Solution) -> np.ndarray:
@@ -1316,18 +1322,18 @@ def covariance_root(sol: Solution) -> np.ndarray:
     """
     if sol.root is None:
         lin = linearisation(sol)
-        sol.root = _null_space_product(lin["Z"], lin["dep"], _inverse_root(lin["N"]))
+        sol.root = _null_space_product(lin["Z"], lin["dep"], *_inverse_root(lin["N"]))
     return sol.root
 
 
-def _null_space_product(Z: np.ndarray, dep: np.ndarray, R: np.ndarray) -> np.ndarray:
+def _null_space_product(Z: np.ndarray, dep: np.ndarray, R: np.ndarray, upper: bool) -> np.ndarray:
     """Z R for a `_reduced` basis Z (n_w, r) and R (r, r): Z's free rows are the identity's, in order, so
-    only its dependent rows are multiplied, by a triangular product when R is upper triangular (the
+    only its dependent rows are multiplied, by a triangular product when R is ``upper`` triangular (the
     Cholesky path of `_inverse_root`): ~a quarter of the flops of Z @ R, the same numbers to rounding."""
     free = np.setdiff1d(np.arange(Z.shape[0]), dep)
     out = np.empty((Z.shape[0], R.shape[1]))
     out[free] = R
-    if not np.any(np.tril(R, -1)):
+    if upper:
         out[dep] = scipy.linalg.blas.dtrmm(1.0, R, Z[dep], side=1, lower=0)
     else:
         out[dep] = Z[dep] @ R
@@ -1737,7 +1743,10 @@ def _arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     g, Z, lu, dep = lin["g"], lin["Z"], lin["lu"], lin["dep"]
     # the information without the late readings: the whole window's less theirs (the overlap's rows only)
     JZ_late = np.asarray(J[rows] @ Z)
-    R = _inverse_root(lin["N"] - JZ_late.T @ JZ_late)
+    N_early = JZ_late.T @ JZ_late
+    np.subtract(lin["N"], N_early, out=N_early)
+    R, _ = _inverse_root(N_early)
+    del N_early
     # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular
     # solution of G dw = -g on the dependent unknowns, then the least-squares step along Z
     dw = np.zeros(prob.n_w)

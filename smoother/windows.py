@@ -409,9 +409,12 @@ def _beside(main, other, sol: nlp.Solution):
     """``main()``, with ``other()`` run meanwhile in a second thread when `nlp.eval_threads` allows; returns
     main's result (other's is kept where it keeps it).
 
-    Both read the solution's linearisation, computed first; they share nothing else, so the answers are
-    those of running them one after the other.  Measured on the 24-h case: a window's covariances (~1.6 s)
-    and the next one's arrival cost (~0.24 s) are numpy's and BLAS's work, which release the GIL.
+    Both read the solution's linearisation and covariance root, computed first (the two largest
+    allocations are then not made at once: the 6-h run's peak 821 MiB with the root beside the arrival
+    cost, 720 without the thread); they share nothing else, so the answers are those of running them
+    one after the other.  Measured on the 24-h case: the rest of a window's estimate (its slots'
+    covariances, ~0.3 s) and the next one's arrival cost (~0.24 s) are numpy's and BLAS's work, which
+    release the GIL.
     """
     if nlp.eval_threads() < 2:
         out = main()
@@ -419,7 +422,7 @@ def _beside(main, other, sol: nlp.Solution):
         return out
     from concurrent.futures import ThreadPoolExecutor
 
-    nlp.linearisation(sol)
+    nlp.covariance_root(sol)
     if not _HELPER:
         _HELPER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="smoother-window"))
     job = _HELPER[0].submit(other)
