@@ -582,7 +582,8 @@ class _LastCall(ca.Callback):
     same point every iteration; all three are made of the intervals' Jacobians (`_solver_derivatives`),
     which cost most of an evaluation: shared through one of these, they are computed once a point.
     The lifted (warm) formulation's constraint Jacobian alone holds them, and IPOPT asks for it twice at
-    one point of every solve (a window's 5 evaluations -> 4).  The inputs are compared exactly, so an answer is always the function's at the inputs given.
+    one point of every solve (a window's 5 evaluations -> 4).  The inputs are compared exactly, so an
+    answer is always the function's at the inputs given.
     """
 
     def __init__(self, name: str, f: ca.Function):

@@ -386,14 +386,9 @@ def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(
 def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(short_case):
     """The covariance (and the arrival cost's Gauss-Newton step) in the constraints' null space equal
     the constrained least-squares formulas solved directly: the dense KKT system [[JᵀJ, Gᵀ], [G, 0]]."""
-    case, arc, truth = short_case
-    arc = arc.slice(0.0, 400.0)
-    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
-    layout = _layout(arc, truth, settings)
-    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
+    arc, inertia, settings, layout, model, init = _knotted_400s(short_case, 0.0, 0)
     assert model.torque
-    sol = nlp.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
-                    _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    sol = nlp.solve(arc, inertia, settings, model, init, 1.0, layout=layout)
     prob = sol.problem
 
     def kkt(p, rhs_top, rhs_bottom):
@@ -439,13 +434,8 @@ def test_null_space_covariance_and_arrival_step_equal_the_dense_kkt_solution(sho
 def test_the_null_space_basis_is_the_lu_solve_with_the_later_torques_exactly_zero(short_case):
     """Z by the nodes' recursion: the LU solve's basis to rounding, G Z = 0, a node's rows exactly zero on
     the torques of the intervals after it; the information by row blocks is the full product's."""
-    case, arc, truth = short_case
-    arc = arc.slice(0.0, 400.0)
-    settings = SmootherSettings(dipole="linear", dipole_knot_s=100.0, bias="linear", bias_knot_s=100.0)
-    layout = _layout(arc, truth, settings)
-    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "linear")
-    sol = nlp.solve(arc, dyn.Inertia(case.inertia_kg_m2), settings, model,
-                    _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    arc, inertia, settings, layout, model, init = _knotted_400s(short_case, 0.0, 0)
+    sol = nlp.solve(arc, inertia, settings, model, init, 1.0, layout=layout)
     prob = sol.problem
     J, G, _ = prob.linear_jacobians(sol.w_opt, sol.p_val)
     Z, lu, dep = nlp._reduced(prob, sol.w_opt, G)
