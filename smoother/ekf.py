@@ -53,6 +53,7 @@ Measurements behind every default: docs/design/ekf.md.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -504,13 +505,16 @@ def _filter_chunk(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
 
 @lru_cache(maxsize=16)
 def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: int):
-    """`_filter_chunk` bound once to its own Fortran-ordered numpy arrays: (evaluate, inputs, outputs, buffer).
+    """`_filter_chunk` bound once to its own Fortran-ordered numpy arrays: (evaluate, inputs, outputs, buffer,
+    lock).
 
     Evaluated through a CasADi FunctionBuffer (no conversion of the three n x n
     matrices per step, which cost more than the evaluation).  One buffer per
     chunk function, bound once and refilled by each call: a second buffer of the
-    same function read the first one's inputs (measured with casadi 3.8.2), and
-    `filter_forward` is not re-entrant anyway.  The buffer is returned so that the cache keeps it alive.
+    same function read the first one's inputs (measured with casadi 3.8.2).  A
+    run holds the buffer's lock: the next window's warm start runs in a helper
+    thread (`windows._beside`), and filters of other layouts, with their own
+    buffers, may run beside it.  The buffer is returned so that the cache keeps it alive.
     """
     chunk = _filter_chunk(j_flat, normals_flat, layout, n_chunk)
     n, N = layout.n_err, n_chunk
@@ -524,7 +528,7 @@ def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
         buf.set_arg(i, memoryview(v.T))
     for i, v in enumerate(res):
         buf.set_res(i, memoryview(v.T))
-    return trigger, args, res, buf
+    return trigger, args, res, buf, threading.Lock()
 
 
 def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0: np.ndarray, P0: np.ndarray,
@@ -570,40 +574,41 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     fields = {"h": hs, "b0": b[prev_b], "b1": b[steps], "r0": r[prev_b], "r1": r[steps], "sun": sun[prev_b],
               "lit": lit[prev_b], "bg": bg[ri], "sel": onehot[ri], "y": y[ri], "flag": flag}
     N = FILTER_CHUNK
-    trigger, args, res, _ = _chunk_buffer(tuple(np.asarray(inertia.J, dtype=float).ravel()),
+    trigger, args, res, _, lock = _chunk_buffer(tuple(np.asarray(inertia.J, dtype=float).ravel()),
                                        tuple(np.asarray(model.normals).ravel()), L, N)
-    names = ("h", "b0", "b1", "r0", "r1", "sun", "lit", "bg", "sel", "y", "flag")
-    args[0][:, 0] = x0
-    args[1][:] = P0
-    args[2][:] = 0.0
-    for v, c in zip(args[14:], (k, R, var_tau, None, var_f, gate2, model.field_tau_s)):
-        v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
-    xs_f, Ps_f, xs_p, Ps_p, phis, nus, Ss, d2s, uses = [], [], [], [], [], [], [], [], []
-    n_steps = len(steps)
+    with lock:
+        names = ("h", "b0", "b1", "r0", "r1", "sun", "lit", "bg", "sel", "y", "flag")
+        args[0][:, 0] = x0
+        args[1][:] = P0
+        args[2][:] = 0.0
+        for v, c in zip(args[14:], (k, R, var_tau, None, var_f, gate2, model.field_tau_s)):
+            v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
+        xs_f, Ps_f, xs_p, Ps_p, phis, nus, Ss, d2s, uses = [], [], [], [], [], [], [], [], []
+        n_steps = len(steps)
 
-    def blocks(v, m):                                      # (n, n N) -> (m, n, n)
-        return v.reshape(n_err, n_err, N, order="F")[:, :, :m].transpose(2, 0, 1).copy()
+        def blocks(v, m):                                      # (n, n N) -> (m, n, n)
+            return v.reshape(n_err, n_err, N, order="F")[:, :, :m].transpose(2, 0, 1).copy()
 
-    for c0 in range(0, n_steps, FILTER_CHUNK):
-        sl = slice(c0, min(c0 + FILTER_CHUNK, n_steps))
-        m = sl.stop - sl.start
-        for v, nm in zip(args[3:3 + len(names)], names):
-            f = fields[nm][sl]
-            v[:, :m] = f.T if f.ndim == 2 else f[None, :]
-            # padding: zero-length steps without a reading (the state passes unchanged)
-            v[:, m:] = v[:, m - 1:m] if nm in ("b0", "b1", "r0", "r1", "sun", "bg", "sel") else 0.0
-        trigger()
-        xa, Pa, ra, xp, Pp, ph, nu, S, d2, use = res
-        xs_f.append(xa[:, :m].T.copy()), xs_p.append(xp[:, :m].T.copy())
-        if covariances:
-            Ps_f.append(blocks(Pa, m)), Ps_p.append(blocks(Pp, m)), phis.append(blocks(ph, m))
-        nus.append(nu[0, :m].copy()), Ss.append(S[0, :m].copy()), d2s.append(d2[0, :m].copy())
-        uses.append(use[0, :m].copy())
-        args[0][:, 0] = xa[:, m - 1]
-        args[1][:] = Pa[:, n_err * (m - 1):n_err * m]
-        args[2][0, 0] = ra[0, m - 1]
-        if progress is not None:
-            progress("ekf", start + int(np.sum(flag[:sl.stop])), arc.n)
+        for c0 in range(0, n_steps, FILTER_CHUNK):
+            sl = slice(c0, min(c0 + FILTER_CHUNK, n_steps))
+            m = sl.stop - sl.start
+            for v, nm in zip(args[3:3 + len(names)], names):
+                f = fields[nm][sl]
+                v[:, :m] = f.T if f.ndim == 2 else f[None, :]
+                # padding: zero-length steps without a reading (the state passes unchanged)
+                v[:, m:] = v[:, m - 1:m] if nm in ("b0", "b1", "r0", "r1", "sun", "bg", "sel") else 0.0
+            trigger()
+            xa, Pa, ra, xp, Pp, ph, nu, S, d2, use = res
+            xs_f.append(xa[:, :m].T.copy()), xs_p.append(xp[:, :m].T.copy())
+            if covariances:
+                Ps_f.append(blocks(Pa, m)), Ps_p.append(blocks(Pp, m)), phis.append(blocks(ph, m))
+            nus.append(nu[0, :m].copy()), Ss.append(S[0, :m].copy()), d2s.append(d2[0, :m].copy())
+            uses.append(use[0, :m].copy())
+            args[0][:, 0] = xa[:, m - 1]
+            args[1][:] = Pa[:, n_err * (m - 1):n_err * m]
+            args[2][0, 0] = ra[0, m - 1]
+            if progress is not None:
+                progress("ekf", start + int(np.sum(flag[:sl.stop])), arc.n)
     xf, xp, nu, S, d2, use = (np.concatenate(v) for v in (xs_f, xs_p, nus, Ss, d2s, uses))
     rows = np.flatnonzero(flag > 0)                        # the steps that end on readings start .. stop-1
     hist.x_pred[:], hist.x_filt[:] = xp[rows], xf[rows]
@@ -1098,8 +1103,7 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
     wall_start = time.perf_counter() - wall0
 
     # -- the model(s), over the whole arc from the chosen start
-    runs = []
-    for mdl in models:
+    def run(mdl, progress=progress):
         x0, P0 = mdl.extend(chosen.x0, chosen.P0)
         if burn is not None and mdl is base:
             rest = filter_forward(arc, inertia, mdl, k, burn.x_filt[-1], burn.P_filt[-1], sigma_meas, grid, stop,
@@ -1107,7 +1111,20 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
             hist = burn if rest is None else FilterHistory.concatenate([burn, rest])
         else:
             hist = filter_forward(arc, inertia, mdl, k, x0, P0, sigma_meas, grid, progress=progress)
-        runs.append((log_likelihood(hist), mdl, hist))
+        return log_likelihood(hist), mdl, hist
+
+    from .nlp import eval_threads
+
+    if len(models) > 1 and eval_threads() >= 2:
+        # side by side: each model has its own chunk buffer, and its CasADi calls release the GIL (the flare
+        # case's bank of walk and panels 4.4 -> 3.9 s); the same histories as one after the other
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="smoother-filter") as pool:
+            # the progress bar follows the first model's run only (two runs would move it back and forth)
+            runs = list(pool.map(run, models, [progress] + [None] * (len(models) - 1)))
+    else:
+        runs = [run(mdl) for mdl in models]
     ll, model, hist = max(runs, key=lambda r: r[0])
     wall_filter = time.perf_counter() - wall0
     finite = bool(np.all(np.isfinite(hist.x_filt)))

@@ -980,6 +980,7 @@ class Solution:
     linear: dict = field(default_factory=dict, repr=False)         # `linearisation`, once computed
     slot_cov: tuple | None = field(default=None, repr=False)       # `slot_covariances` of `root`, once computed
     arrivals: dict = field(default_factory=dict, repr=False)       # `arrival_prior` by node time, once computed
+    tracks: dict = field(default_factory=dict, repr=False)         # `smoother.filter_track` by its inputs, once run
 
     @property
     def k_ref(self) -> float:

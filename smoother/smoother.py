@@ -663,8 +663,18 @@ def filter_track(prev: Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, 
     posterior trajectory starts the nodes past the previous span: open-loop
     propagation over the ~3000 s of a window's new data loses the basin, so
     without it the span must be reached in stages (`_stage_stops`).
-    None when there are fewer than two new readings.
+    None when there are fewer than two new readings.  Kept on the solution by its inputs
+    (`windows.solve_window` runs the next window's beside this window's covariances).
     """
+    key = (float(stop_s), settings, float(sigma))
+    hit = prev.tracks.get(key)
+    if hit is None or hit[0] is not arc or hit[1] is not inertia:
+        prev.tracks[key] = hit = (arc, inertia, _filter_track(prev, arc, stop_s, inertia, settings, sigma))
+    return hit[2]
+
+
+def _filter_track(prev: Solution, arc: Arc, stop_s: float, inertia: dyn.Inertia, settings: SmootherSettings,
+                  sigma: float) -> Track | None:
     from . import ekf
 
     t_e = float(prev.layout.node_t_s[-1])

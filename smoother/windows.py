@@ -308,14 +308,15 @@ def _stage_stops(solved_to_s: float, w: "Window", extend_s: float) -> list[float
 
 def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: float | None, inertia, settings,
                  seed_settings, sigma: float, progress=None, extend_s: float = 600.0, seed_result=None,
-                 found=None, next_start_s: float | None = None) -> tuple[nlp.Solution, WindowResult]:
+                 found=None, ahead: "Window | None" = None) -> tuple[nlp.Solution, WindowResult]:
     """Solve one window: warm-started with the arrival cost when a predecessor exists, else from scratch.
 
     ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
-    ``found``: its `smoother.find_solution`, if already run.  ``next_start_s``: the next window's start
-    when it follows this one: its arrival cost (`nlp.arrival_prior`, kept on the solution) is computed
-    in a second thread beside this window's covariances (`_beside`).
+    ``found``: its `smoother.find_solution`, if already run.  ``ahead``: the next window, when it follows
+    this one: its arrival cost (`nlp.arrival_prior`) and its filter's warm start (`smoother.filter_track`),
+    both kept on the solution, are computed in a second thread beside this window's covariances (`_beside`).
     """
+    base = settings
     t0 = time.perf_counter()
     sub = arc.slice(w.start_s, w.stop_s)
     record = {"segment": w.segment, "window": w.index, "start_s": w.start_s, "stop_s": w.stop_s,
@@ -327,10 +328,7 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
         record.update(start="DE seed", **info)
     else:
         prior, _ = nlp.arrival_prior(prev, w.start_s)
-        # never a longer step than the last window's: a rate wandering about a threshold would otherwise
-        # change the problem's shape (a build, and a cached problem more) from window to window
-        settings = nlp.with_step_for(dataclasses.replace(settings, max_step_s=min(
-            settings.max_step_s, float(np.max(prev.layout.step_s)))), prev.x_nodes)
+        settings = _warm_settings(settings, prev)
         record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
         model = _model(w, settings, dipole)
@@ -396,10 +394,23 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
         record["events"].append({"t_s": w.start_s, "kind": "rejected",
                                  "detail": f"window not accepted ({sol.status}, robust chi2/n {chi2r:.3g}); "
                                            f"its readings are left out of the output"})
-    if accepted and next_start_s is not None:
-        return sol, _beside(lambda: _result(w, sol, sub, sigma, True, record),
-                            lambda: nlp.arrival_prior(sol, next_start_s), sol)
+    if accepted and ahead is not None:
+        def estimate_and_arrival():
+            r = _result(w, sol, sub, sigma, True, record)
+            nlp.arrival_prior(sol, ahead.start_s)
+            return r
+
+        return sol, _beside(estimate_and_arrival, lambda: sm.filter_track(
+            sol, arc, ahead.stop_s, inertia, _warm_settings(base, sol), sigma), sol)
     return sol, _result(w, sol, sub, sigma, bool(accepted), record)
+
+
+def _warm_settings(settings: SmootherSettings, prev: nlp.Solution) -> SmootherSettings:
+    """A warm window's settings: its integration step for the previous solution's rates, never longer than
+    that solution's (a rate wandering about a threshold would otherwise change the problem's shape, a build
+    and a cached problem more, from window to window)."""
+    return nlp.with_step_for(dataclasses.replace(settings, max_step_s=min(
+        settings.max_step_s, float(np.max(prev.layout.step_s)))), prev.x_nodes)
 
 
 _HELPER: list = []
@@ -676,7 +687,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
                               extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
                               found=first_found if w is windows[0] else None,
-                              next_start_s=windows[n + 1].start_s if ahead else None)
+                              ahead=windows[n + 1] if ahead else None)
         if w is windows[0]:
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
             if auto:

@@ -145,6 +145,10 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     layout, model = wn._layout(sub, w0, settings), wn._model(w0, settings, "constant")
     sol = nlp.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0, layout=layout)
     track = sm.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0)
+    # kept on the solution by its inputs (the next window's is run beside this one's covariances)
+    assert sm.filter_track(sol, arc, w1.stop_s, inertia, settings, 1.0) is track
+    other = sm.filter_track(sol, arc, w1.stop_s, inertia, dataclasses.replace(settings, sigma_bias_nT=1.0), 1.0)
+    assert other is not track and not np.array_equal(other.c, track.c)
     t_e = sol.layout.node_t_s[-1]
     assert track.t_s[0] == pytest.approx(t_e) and track.t_s[-1] == pytest.approx(w1.stop_s)
     # it starts where the solution ends, with its covariance: within the solution's sigma there (after the
