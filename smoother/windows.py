@@ -424,8 +424,8 @@ def _beside(main, other, sol: nlp.Solution):
     allocations are then not made at once: the 6-h run's peak 821 MiB with the root beside the arrival
     cost, 720 without the thread); they share nothing else, so the answers are those of running them
     one after the other.  Measured on the 24-h case: the rest of a window's estimate (its slots'
-    covariances, ~0.3 s) and the next one's arrival cost (~0.24 s) are numpy's and BLAS's work, which
-    release the GIL.
+    covariances, ~0.3 s) and the next one's arrival cost (~0.24 s) in the main thread, the next one's
+    filter warm start (~0.75 s) in the helper: numpy's, BLAS's and CasADi's work, which release the GIL.
     """
     if nlp.eval_threads() < 2:
         out = main()
