@@ -131,15 +131,20 @@ def clean_axis(t_s: np.ndarray, y: np.ndarray, sigma: float, threshold: float = 
     return keep
 
 
+#: Readings of each axis an arc must hold: the calibration's splines need them (`pipeline.build_arc`
+#: refuses a shorter arc before any method runs).
+MIN_AXIS_READINGS = 8
+
+
 def _vectors(arc: Arc, sigma: float, max_gap_factor: float = 2.5):
     """Field vectors (M, 3) in sensor units at reading times where all three axes are covered."""
     splines, n_out, spacing = [], 0, []
     for a in range(3):
         sel = arc.axis == a
         t, y = arc.t_s[sel], np.asarray(arc.y[sel], dtype=float)
-        if len(t) < 8:
-            raise SmootherError(f"scale calibration: expected at least 8 readings of axis {'xyz'[a]}, "
-                                f"got {len(t)}")
+        if len(t) < MIN_AXIS_READINGS:
+            raise SmootherError(f"scale calibration: expected at least {MIN_AXIS_READINGS} readings of axis "
+                                f"{'xyz'[a]}, got {len(t)}")
         keep = clean_axis(t, y, sigma)
         n_out += int((~keep).sum())
         t, y = t[keep], y[keep]

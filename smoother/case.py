@@ -393,15 +393,25 @@ class Case:
         """The folder of the case file (paths in it are relative to it)."""
         return self.path.parent
 
-    def load_telemetry(self):
-        """Read the telemetry and keep the arc (`Telemetry.select`); epoch0 = arc start if given."""
+    def load_telemetry(self, min_per_axis: int = 0):
+        """Read the telemetry and keep the arc (`Telemetry.select`); epoch0 = arc start if given.
+
+        An arc with fewer than ``min_per_axis`` readings of an axis is refused, naming the telemetry file
+        (or the case's [arc], when it made the arc that short).
+        """
         from .telemetry import read_telemetry
 
         tel = read_telemetry(self.telemetry_path)
-        if self.arc_start is None and self.arc_stop is None:
-            return tel
-        return tel.select(self.arc_start, self.arc_stop, where=self.path,
-                          where_line=find_key_line(self.text, "arc"))
+        where, line = self.telemetry_path, None
+        if self.arc_start is not None or self.arc_stop is not None:
+            where, line = self.path, find_key_line(self.text, "arc")
+            tel = tel.select(self.arc_start, self.arc_stop, where=where, where_line=line)
+        counts = tel.counts_per_axis()
+        if min(counts) < min_per_axis:
+            raise CaseError(where, f"the arc holds {counts[0]} readings of x, {counts[1]} of y and {counts[2]} of z: "
+                                   f"at least {min_per_axis} of each axis are needed (the scale's calibration, "
+                                   f"and the attitude about all three axes)", line)
+        return tel
 
 
 def _require(table: dict, key: str, path, text, table_name: str | None):

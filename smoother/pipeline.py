@@ -29,7 +29,9 @@ def build_arc(case, telemetry=None) -> Arc:
     """The arc of a case: its telemetry with the model field and position at each reading."""
     from .environment import environment_at
 
-    tel = telemetry if telemetry is not None else case.load_telemetry()
+    from .calibration import MIN_AXIS_READINGS
+
+    tel = telemetry if telemetry is not None else case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
     # the environment on a regular grid covering the arc, then splined: exact at the
     # grid, far below a nT in between (see docs/design/environment.md); it runs ENV_MARGIN_S past the
     # last reading, because the shooting grid of a window ends on a node, which may lie after it
@@ -151,9 +153,13 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
 
     t0 = time.perf_counter()
     case = load_case(case_path)
+    arc = build_arc(case)
+    if case.counts_path is not None:
+        from .pointing import read_counts
+
+        read_counts(case.counts_path)      # checked before the run (its fit is the report's): a bad file fails now
     out = Path(out_dir) if out_dir is not None else case.folder / "out" / method
     out.mkdir(parents=True, exist_ok=True)
-    arc = build_arc(case)
     progress = None if quiet else _progress_printer()
     if not quiet:
         print(f"smoother: {case.name}: {arc.n} readings over {arc.duration_s:.0f} s, method {method}",

@@ -266,14 +266,19 @@ def make_report(case_path, out_dir=None, methods=DEFAULT_METHODS, rerun: bool = 
     if case_file.is_dir():
         case_file = case_file / "case.toml"
     case = load_case(case_file)
+    tel = case.load_telemetry()
+    counts = None
+    if case.counts_path is not None:
+        from .pointing import read_counts
+
+        counts = read_counts(case.counts_path)         # a bad file is the user's to mend: fails before the runs
     out = Path(out_dir) if out_dir is not None else case.folder / "out"
     out.mkdir(parents=True, exist_ok=True)
-    tel = case.load_telemetry()
     epoch0 = tel.epoch0
     results = [_collect(case_file, case, out / m, m, rerun, epoch0) for m in methods]
     ctx = _Context(case=case, out=out, epoch0=epoch0, t_tel_s=np.asarray(tel.t_s, float),
                    axis=np.asarray(tel.axis, int), value=np.asarray(tel.value, float), results=results,
-                   span_s=float(tel.t_s[-1] - tel.t_s[0]) if len(tel.t_s) else 0.0)
+                   span_s=float(tel.t_s[-1] - tel.t_s[0]) if len(tel.t_s) else 0.0, counts=counts)
     truth_path = case.folder / "truth.csv"
     if truth_path.exists():
         from .telemetry import read_truth
@@ -282,13 +287,6 @@ def make_report(case_path, out_dir=None, methods=DEFAULT_METHODS, rerun: bool = 
             ctx.truth = read_truth(truth_path, epoch0=epoch0)
         except Exception as exc:
             print(f"report: truth.csv not used: {_one_line(exc)}", file=sys.stderr)
-    if case.counts_path is not None and case.counts_path.exists():
-        from .pointing import read_counts
-
-        try:
-            ctx.counts = read_counts(case.counts_path)
-        except Exception as exc:
-            print(f"report: counts not used: {_one_line(exc)}", file=sys.stderr)
     for r in results:
         _analyse(ctx, r)
 

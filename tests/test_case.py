@@ -253,6 +253,24 @@ def test_arc_outside_the_telemetry(tmp_path):
     assert info.value.path == case.path and info.value.line == line_of(text, "[arc]")
 
 
+
+def test_an_arc_too_short_for_its_unknowns(tmp_path):
+    """Fewer than ``min_per_axis`` readings of an axis (`pipeline.build_arc` asks for the calibration's
+    `MIN_AXIS_READINGS`): refused naming the file, or the case's [arc] when it made the arc that short."""
+    case = load_case(make_case(tmp_path))
+    assert case.load_telemetry(min_per_axis=10).counts_per_axis() == (10, 10, 10)
+    text = CASE + '\n[arc]\nstop = "2024-02-22T22:25:20Z"\n'                  # 21 readings: 7 of x
+    case = load_case(make_case(tmp_path, text))
+    assert case.load_telemetry().counts_per_axis() == (7, 7, 7)
+    with pytest.raises(CaseError, match="holds 7 readings of x, 7 of y and 7 of z: at least 8") as info:
+        case.load_telemetry(min_per_axis=8)
+    assert info.value.path == case.path and info.value.line == line_of(text, "[arc]")
+    short = "".join(TELEMETRY.splitlines(keepends=True)[:13])                  # 12 readings
+    case = load_case(make_case(tmp_path, CASE, short))
+    with pytest.raises(CaseError, match="holds 4 readings of x") as info:
+        case.load_telemetry(min_per_axis=8)
+    assert info.value.path == case.telemetry_path and "\n" not in str(info.value)
+
 @pytest.mark.parametrize("inertia, expected", [
     ("[0.1, -0.2, 0.3]", "not positive definite"),
     ("[0.1, 0.1, 0.0]", "not positive definite"),

@@ -106,6 +106,25 @@ def test_run_on_a_bad_case_fails_before_estimating(tmp_path, capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("method", ["smoother", "ekf"])
+def test_run_on_an_arc_too_short_is_one_line_before_estimating(tmp_path, capsys, method):
+    p = make_case(tmp_path, CASE + '\n[arc]\nstop = "2024-02-22T22:25:14Z"\n')      # 15 readings, 5 of x
+    code = cli.main(["run", str(p), "--method", method, "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert f"{p}:" in err and "holds 5 readings of x, 5 of y and 5 of z: at least 8 of each axis" in err
+    assert not (tmp_path / "out").exists()                            # nothing written
+
+@pytest.mark.parametrize("command", ["run", "report"])
+def test_a_bad_counts_file_fails_before_estimating(tmp_path, capsys, command):
+    p = make_case(tmp_path, CASE + '\n[detector]\ncounts = "counts.csv"\n')
+    (tmp_path / "counts.csv").write_text("time_utc,counts\n2024-02-22T22:25:00.000Z,5\n2024-02-22T22:25:10.000Z,abc\n")
+    code = cli.main([command, str(p), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert f"{tmp_path / 'counts.csv'}:3: column 'counts': expected a number, got 'abc'" in err
+    assert not (tmp_path / "out").exists()
+
 def test_missing_case_file(tmp_path, capsys):
     assert cli.main(["check", str(tmp_path / "nope.toml")]) == 2
     err = capsys.readouterr().err
