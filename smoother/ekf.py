@@ -511,10 +511,9 @@ def _chunk_buffer(j_flat: tuple, normals_flat: tuple, layout: Layout, n_chunk: i
     Evaluated through a CasADi FunctionBuffer (no conversion of the three n x n
     matrices per step, which cost more than the evaluation).  One buffer per
     chunk function, bound once and refilled by each call: a second buffer of the
-    same function read the first one's inputs (measured with casadi 3.8.2).  A
-    run holds the buffer's lock: the next window's warm start runs in a helper
-    thread (`windows._beside`), and filters of other layouts, with their own
-    buffers, may run beside it.  The buffer is returned so that the cache keeps it alive.
+    same function read the first one's inputs (measured with casadi 3.8.2), so a
+    run holds the buffer's lock (the next window's warm start runs in a helper
+    thread, `windows._beside`).  The buffer is returned so that the cache keeps it alive.
     """
     chunk = _filter_chunk(j_flat, normals_flat, layout, n_chunk)
     n, N = layout.n_err, n_chunk
@@ -1103,7 +1102,8 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
     wall_start = time.perf_counter() - wall0
 
     # -- the model(s), over the whole arc from the chosen start
-    def run(mdl, progress=progress):
+    runs = []
+    for mdl in models:
         x0, P0 = mdl.extend(chosen.x0, chosen.P0)
         if burn is not None and mdl is base:
             rest = filter_forward(arc, inertia, mdl, k, burn.x_filt[-1], burn.P_filt[-1], sigma_meas, grid, stop,
@@ -1111,20 +1111,7 @@ def run_ekf(arc: Arc, inertia: dyn.Inertia, settings: EkfSettings, k, seed=None,
             hist = burn if rest is None else FilterHistory.concatenate([burn, rest])
         else:
             hist = filter_forward(arc, inertia, mdl, k, x0, P0, sigma_meas, grid, progress=progress)
-        return log_likelihood(hist), mdl, hist
-
-    from .nlp import eval_threads
-
-    if len(models) > 1 and eval_threads() >= 2:
-        # side by side: each model has its own chunk buffer, and its CasADi calls release the GIL (the flare
-        # case's bank of walk and panels 4.4 -> 3.9 s); the same histories as one after the other
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="smoother-filter") as pool:
-            # the progress bar follows the first model's run only (two runs would move it back and forth)
-            runs = list(pool.map(run, models, [progress] + [None] * (len(models) - 1)))
-    else:
-        runs = [run(mdl) for mdl in models]
+        runs.append((log_likelihood(hist), mdl, hist))
     ll, model, hist = max(runs, key=lambda r: r[0])
     wall_filter = time.perf_counter() - wall0
     finite = bool(np.all(np.isfinite(hist.x_filt)))

@@ -431,7 +431,7 @@ def test_auto_picks_the_panel_model_when_panel_currents_move_the_dipole():
     lls = est.stats["model_log_likelihood"]
     assert est.stats["model"] == "panels" and lls["panels"] > lls["walk"]
     walk = run_ekf(arc, INERTIA, EkfSettings(start_bank="off", dipole_model="walk"), K_TRUE, seed=seed)
-    # the models run side by side in threads (two cores): each the same as when it runs alone
+    # each model the same as when it runs alone
     assert lls["walk"] == walk.stats["model_log_likelihood"]["walk"]
     late = arc.t_s > 300.0
     e = {n: np.sqrt(np.mean(np.degrees(att.error_angle_rad(r.q, sim.q))[late] ** 2)) for n, r in
