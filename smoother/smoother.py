@@ -469,11 +469,11 @@ def rigid_kept_warning(choice: dict | None) -> str | None:
 
     The rigid model holds no process torque and no dipole variation between its knots: what the spacecraft
     has of them the attitude absorbs about the field, where no residual shows it, and the sigma does not
-    cover it.  Every such answer of the sweeps was overconfident (varied-missions draws 7 and 19: errors 0.30
-    and 0.59 deg against 0.07- and 0.30-deg sigmas, NEES 14 and 10); neither the correlated-residual sandwich,
-    nor a consider covariance scaled by REML, nor Akaike-weighted model averaging widened them
-    (docs/design/smoother.md).  An answer that stayed rigid through the continuation (no flexible fit to
-    compare: the model-consistent arcs) is not warned.
+    cover it.  Written for varied-missions draws 7 and 19 (errors 0.30 and 0.59 deg against 0.07- and
+    0.30-deg sigmas, NEES 14 and 10); neither the correlated-residual sandwich, nor a consider covariance
+    scaled by REML, nor model averaging widened them (docs/design/smoother.md).  An answer that stayed rigid
+    through the continuation (no flexible fit to compare: the model-consistent arcs) is not warned, and
+    since at least ed83d5c draws 7 and 19 are such answers too: the branch fires on no run of the sweeps.
     """
     if not choice or choice.get("chosen") != "rigid" or "rigid_status" not in choice:
         return None
