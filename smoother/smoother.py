@@ -473,7 +473,7 @@ def rigid_kept_warning(choice: dict | None) -> str | None:
     0.30-deg sigmas, NEES 14 and 10); neither the correlated-residual sandwich, nor a consider covariance
     scaled by REML, nor model averaging widened them (docs/design/smoother.md).  An answer that stayed rigid
     through the continuation (no flexible fit to compare: the model-consistent arcs) is not warned, and
-    since at least ed83d5c draws 7 and 19 are such answers too: the branch fires on no run of the sweeps.
+    at ed83d5c draws 7 and 19 are such answers too (no sweep run is known to take this branch now).
     """
     if not choice or choice.get("chosen") != "rigid" or "rigid_status" not in choice:
         return None
