@@ -27,9 +27,8 @@ ENV_MARGIN_S = 120.0
 
 def build_arc(case, telemetry=None) -> Arc:
     """The arc of a case: its telemetry with the model field and position at each reading."""
-    from .environment import environment_at
-
     from .calibration import MIN_AXIS_READINGS
+    from .environment import environment_at
 
     tel = telemetry if telemetry is not None else case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
     # the environment on a regular grid covering the arc, then splined: exact at the

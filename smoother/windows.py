@@ -313,8 +313,9 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
 
     ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
     ``found``: its `smoother.find_solution`, if already run.  ``ahead``: the next window, when it follows
-    this one: its arrival cost (`nlp.arrival_prior`) and its filter's warm start (`smoother.filter_track`),
-    both kept on the solution, are computed in a second thread beside this window's covariances (`_beside`).
+    this one: its arrival cost (`nlp.arrival_prior`), after this window's covariances, and its filter's
+    warm start (`smoother.filter_track`), in a second thread beside them (`_beside`), both kept on the
+    solution.
     """
     base = settings
     t0 = time.perf_counter()
