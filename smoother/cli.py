@@ -44,14 +44,21 @@ def _days(ns: int) -> float:
 
 
 def cmd_check(args) -> int:
-    """Load a case and its telemetry, check the TLE against the arc, print a summary."""
+    """Load a case and what `run` reads of it, checked as `run` checks it (the arc's readings per axis, the
+    detector counts file), check the TLE against the arc, print a summary."""
     import numpy as np
 
+    from .calibration import MIN_AXIS_READINGS
     from .case import load_case
     from .times import format_utc
 
     case = load_case(args.case)
-    tel = case.load_telemetry()
+    tel = case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
+    counts = None
+    if case.counts_path is not None:
+        from .pointing import read_counts
+
+        counts = read_counts(case.counts_path)
     check_tle_age = _lazy("smoother.orbit", "check_tle_age")
     environment_at = _lazy("smoother.environment", "environment_at")
     t0, t1 = tel.start_utc, tel.stop_utc
@@ -82,6 +89,9 @@ def cmd_check(args) -> int:
         out.insert(3, f"arc        {lo} .. {hi}  (from the case file)")
     if case.sigma is not None:
         out.append(f"sigma      {case.sigma:g} sensor units (given)")
+    if counts is not None:
+        out.append(f"counts     {case.counts_path}  ({len(counts.t_utc)} bins, "
+                   f"{format_utc(counts.t_utc[0])} .. {format_utc(counts.t_utc[-1])})")
     print("\n".join(out))
     if warning:
         print(f"smoother: warning: {warning}", file=sys.stderr)

@@ -75,6 +75,11 @@ def test_check_prints_a_summary(tmp_path, capsys):
     assert "TLE epoch  2024-02-22T12:00:00.000Z" in out and "0.43 days from the arc" in out
     b = out.split("|B| model")[1].split()
     assert 15_000 < float(b[0]) <= float(b[2]) < 65_000  # nT, a low Earth orbit
+    assert "counts" not in out
+    p = make_case(tmp_path, CASE + '\n[detector]\ncounts = "counts.csv"\n')
+    (tmp_path / "counts.csv").write_text("time_utc,counts\n2024-02-22T22:25:00.000Z,5\n2024-02-22T22:25:10.000Z,7\n")
+    assert cli.main(["check", str(p)]) == 0
+    assert "(2 bins, 2024-02-22T22:25:00.000Z .. 2024-02-22T22:25:10.000Z)" in capsys.readouterr().out
 
 
 def bad_case_error(tmp_path, capsys, text: str, argv_head=("check",)) -> tuple[int, str]:
@@ -106,20 +111,21 @@ def test_run_on_a_bad_case_fails_before_estimating(tmp_path, capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("method", ["smoother", "ekf"])
-def test_run_on_an_arc_too_short_is_one_line_before_estimating(tmp_path, capsys, method):
+@pytest.mark.parametrize("argv", [["run", "--method", "smoother"], ["run", "--method", "ekf"], ["check"]],
+                         ids=["smoother", "ekf", "check"])
+def test_an_arc_too_short_is_one_line_before_estimating(tmp_path, capsys, argv):
     p = make_case(tmp_path, CASE + '\n[arc]\nstop = "2024-02-22T22:25:14Z"\n')      # 15 readings, 5 of x
-    code = cli.main(["run", str(p), "--method", method, "--out", str(tmp_path / "out")])
+    code = cli.main([argv[0], str(p), *argv[1:]] + (["--out", str(tmp_path / "out")] if argv[0] == "run" else []))
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert f"{p}:" in err and "holds 5 readings of x, 5 of y and 5 of z: at least 8 of each axis" in err
     assert not (tmp_path / "out").exists()                            # nothing written
 
-@pytest.mark.parametrize("command", ["run", "report"])
+@pytest.mark.parametrize("command", ["run", "report", "check"])
 def test_a_bad_counts_file_fails_before_estimating(tmp_path, capsys, command):
     p = make_case(tmp_path, CASE + '\n[detector]\ncounts = "counts.csv"\n')
     (tmp_path / "counts.csv").write_text("time_utc,counts\n2024-02-22T22:25:00.000Z,5\n2024-02-22T22:25:10.000Z,abc\n")
-    code = cli.main([command, str(p), "--out", str(tmp_path / "out")])
+    code = cli.main([command, str(p)] + (["--out", str(tmp_path / "out")] if command != "check" else []))
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert f"{tmp_path / 'counts.csv'}:3: column 'counts': expected a number, got 'abc'" in err
