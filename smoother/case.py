@@ -413,6 +413,14 @@ class Case:
                                    f"and the attitude about all three axes)", line)
         return tel
 
+    def load_counts(self):
+        """The detector counts file the case names (`pointing.read_counts`, checked line by line), else None."""
+        if self.counts_path is None:
+            return None
+        from .pointing import read_counts
+
+        return read_counts(self.counts_path)
+
 
 def _require(table: dict, key: str, path, text, table_name: str | None):
     if key not in table:

@@ -54,11 +54,7 @@ def cmd_check(args) -> int:
 
     case = load_case(args.case)
     tel = case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
-    counts = None
-    if case.counts_path is not None:
-        from .pointing import read_counts
-
-        counts = read_counts(case.counts_path)
+    counts = case.load_counts()
     check_tle_age = _lazy("smoother.orbit", "check_tle_age")
     environment_at = _lazy("smoother.environment", "environment_at")
     t0, t1 = tel.start_utc, tel.stop_utc

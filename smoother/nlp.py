@@ -1745,8 +1745,8 @@ def _arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
     g, Z, lu, dep = lin["g"], lin["Z"], lin["lu"], lin["dep"]
     # the information without the late readings: the whole window's less theirs (the overlap's rows only)
     JZ_late = np.asarray(J[rows] @ Z)
-    N_early = JZ_late.T @ JZ_late
-    np.subtract(lin["N"], N_early, out=N_early)
+    N_early = JZ_late.T @ JZ_late                             # the late rows' information, then in place
+    np.subtract(lin["N"], N_early, out=N_early)              # the rest's
     R, _ = _inverse_root(N_early)
     del N_early
     # the Gauss-Newton step of the constrained problem in the constraints' null space: a particular

@@ -153,10 +153,7 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
     t0 = time.perf_counter()
     case = load_case(case_path)
     arc = build_arc(case)
-    if case.counts_path is not None:
-        from .pointing import read_counts
-
-        read_counts(case.counts_path)      # checked before the run (its fit is the report's): a bad file fails now
+    case.load_counts()          # checked before the run (its fit is the report's): a bad file fails now
     out = Path(out_dir) if out_dir is not None else case.folder / "out" / method
     out.mkdir(parents=True, exist_ok=True)
     progress = None if quiet else _progress_printer()

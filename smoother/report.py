@@ -267,11 +267,7 @@ def make_report(case_path, out_dir=None, methods=DEFAULT_METHODS, rerun: bool = 
         case_file = case_file / "case.toml"
     case = load_case(case_file)
     tel = case.load_telemetry()
-    counts = None
-    if case.counts_path is not None:
-        from .pointing import read_counts
-
-        counts = read_counts(case.counts_path)         # a bad file is the user's to mend: fails before the runs
+    counts = case.load_counts()         # a bad file is the user's to mend: fails before the runs
     out = Path(out_dir) if out_dir is not None else case.folder / "out"
     out.mkdir(parents=True, exist_ok=True)
     epoch0 = tel.epoch0

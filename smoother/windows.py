@@ -682,13 +682,13 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     for n, w in enumerate(windows[len(done):], start=len(done)):
         pred = prev_sol if (not w.first and last is not None and last.accepted) else None
         prev_chi2 = last.record["chi2_robust"] if pred is not None else None
-        # the next window's arrival cost beside this one's estimate, when it follows (not after the first
-        # window, whose field-level adaptation may replace its solution)
-        ahead = w is not windows[0] and n + 1 < len(windows) and not windows[n + 1].first
+        # the next window's arrival cost and filter warm start with this one's estimate, when it follows (not
+        # after the first window, whose field-level adaptation may replace its solution)
+        follows = w is not windows[0] and n + 1 < len(windows) and not windows[n + 1].first
         sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
                               extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
                               found=first_found if w is windows[0] else None,
-                              ahead=windows[n + 1] if ahead else None)
+                              ahead=windows[n + 1] if follows else None)
         if w is windows[0]:
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
             if auto:
