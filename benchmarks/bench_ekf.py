@@ -50,8 +50,7 @@ from smoother.arc import Arc  # noqa: E402
 from smoother.calibration import calibrate_scale  # noqa: E402
 from smoother.case import load_case  # noqa: E402
 from smoother.ekf import TUNED_SETTINGS, run_ekf, seed_prior  # noqa: E402
-from smoother.environment import environment_at  # noqa: E402
-from smoother.pipeline import build_arc  # noqa: E402
+from smoother.pipeline import arc_from, build_arc  # noqa: E402
 from smoother.seed import search  # noqa: E402
 from smoother.settings import EkfSettings, SeedSettings, SmootherSettings  # noqa: E402
 from smoother.simulator import PROXY_TLE, Spec, simulate  # noqa: E402
@@ -126,17 +125,8 @@ class _Truth:
 
 
 def arc_from_simulation(sim) -> Arc:
-    """The Arc of a simulation, built as `pipeline.build_arc` does (environment splined from a 10-s grid)."""
-    t = sim.t_s
-    env = environment_at(sim.tle, sim.epoch0, np.arange(np.floor(t[0]) - 10.0, np.ceil(t[-1]) + 11.0, 10.0))
-
-    def env_at(tt):
-        e = env.interpolate(np.asarray(tt, dtype=float))
-        return e.b_gcrf_nT, e.r_gcrf_km
-
-    b, r = env_at(t)
-    return Arc(sim.epoch0, np.asarray(t, float), sim.axis.astype(int), sim.value.astype(float), b, r, env_at,
-               sigma=sim.case["measurement"]["sigma"])
+    """The Arc of a simulation, built as `pipeline.build_arc` builds a case's."""
+    return arc_from(sim.tle, sim.epoch0, sim.t_s, sim.axis, sim.value, sim.case["measurement"]["sigma"])
 
 
 def load_arc(name: str):

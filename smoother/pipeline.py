@@ -28,24 +28,32 @@ ENV_MARGIN_S = 120.0
 def build_arc(case, telemetry=None) -> Arc:
     """The arc of a case: its telemetry with the model field and position at each reading."""
     from .calibration import MIN_AXIS_READINGS
-    from .environment import environment_at
 
     tel = telemetry if telemetry is not None else case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
-    # the environment on a regular grid covering the arc, then splined: exact at the
-    # grid, far below a nT in between (see docs/design/environment.md); it runs ENV_MARGIN_S past the
-    # last reading, because the shooting grid of a window ends on a node, which may lie after it
-    t_s = tel.t_s
+    return arc_from(case.tle, tel.epoch0, tel.t_s, tel.axis, tel.value, case.sigma)
+
+
+def arc_from(tle, epoch0, t_s, axis, value, sigma) -> Arc:
+    """The Arc of readings (times t_s from epoch0, axis indices, values) with the model field and position at each.
+
+    The environment is computed on a regular grid covering the readings, then splined: exact at the grid, far
+    below a nT in between (see docs/design/environment.md); the grid runs ENV_MARGIN_S past the last reading,
+    because the shooting grid of a window ends on a node, which may lie after it.
+    """
+    from .environment import environment_at
+
+    t_s = np.asarray(t_s, float)
     span = float(t_s[-1] - t_s[0]) + ENV_MARGIN_S if len(t_s) else 0.0
     grid = np.linspace(t_s[0], t_s[0] + span, max(4, int(np.ceil(span / 10.0)) + 1))
-    env = environment_at(case.tle, tel.epoch0, grid)
+    env = environment_at(tle, epoch0, grid)
 
     def env_at(t):
         e = env.interpolate(np.asarray(t, dtype=float))
         return e.b_gcrf_nT, e.r_gcrf_km
 
     b, r = env_at(t_s)
-    return Arc(epoch0=tel.epoch0, t_s=np.asarray(t_s, float), axis=np.asarray(tel.axis, int),
-               y=np.asarray(tel.value, float), b_gcrf_nT=b, r_gcrf_km=r, env_at=env_at, sigma=case.sigma)
+    return Arc(epoch0=epoch0, t_s=t_s, axis=np.asarray(axis, int), y=np.asarray(value, float), b_gcrf_nT=b,
+               r_gcrf_km=r, env_at=env_at, sigma=sigma)
 
 
 def _progress_printer(stream=sys.stderr):

@@ -21,7 +21,7 @@ from smoother.calibration import calibrate_scale
 from smoother.ekf import (B, M, N_ERR, TH, W, Layout, blind_hypotheses, difference, ekf_functions,
                           filter_bank, filter_forward, filter_model, inject, log_likelihood, panel_dipole, run_ekf,
                           step_grid)
-from smoother.environment import environment_at
+from smoother.pipeline import arc_from
 from smoother.settings import EkfSettings
 from smoother.simulator import Spec, simulate
 
@@ -37,17 +37,8 @@ CLEAN = Spec().replace(
 
 
 def arc_from_simulation(sim) -> Arc:
-    """The Arc of a simulation, built as `pipeline.build_arc` does (environment splined from a 10-s grid)."""
-    t = sim.t_s
-    env = environment_at(sim.tle, sim.epoch0, np.arange(np.floor(t[0]) - 10.0, np.ceil(t[-1]) + 11.0, 10.0))
-
-    def env_at(tt):
-        e = env.interpolate(np.asarray(tt, dtype=float))
-        return e.b_gcrf_nT, e.r_gcrf_km
-
-    b, r = env_at(t)
-    return Arc(sim.epoch0, np.asarray(t, float), sim.axis.astype(int), sim.value.astype(float), b, r, env_at,
-               sigma=sim.case["measurement"]["sigma"])
+    """The Arc of a simulation, built as `pipeline.build_arc` builds a case's."""
+    return arc_from(sim.tle, sim.epoch0, sim.t_s, sim.axis, sim.value, sim.case["measurement"]["sigma"])
 
 
 @pytest.fixture(scope="module")
