@@ -203,6 +203,26 @@ def _figure(nrows=1, ncols=1, width=10.0, height=3.4, **kw):
     return fig, fig.subplots(nrows, ncols, squeeze=False, **kw)
 
 
+def _plain_log_ticks(axis, lo: float, hi: float) -> None:
+    """Label a log axis spanning lo..hi with plain numbers and no minor labels.
+
+    Over less than a decade matplotlib labels every minor tick in powers of ten, overprinted ("3x10^-2 4x10^-2
+    6x10^-2"); here the ticks are at 1, 2, 3, 5 x 10^n over up to a decade, 1, 2, 5 x 10^n up to 2.5 decades, and
+    at the powers of ten beyond, labelled like 0.05 or 20.
+    """
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        return
+    decades = math.log10(hi / lo)
+    subs = (1.0, 2.0, 3.0, 5.0) if decades <= 1.0 else (1.0, 2.0, 5.0) if decades <= 2.5 else (1.0,)
+    ticks = [m * 10.0 ** e for e in range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
+             for m in subs if lo <= m * 10.0 ** e <= hi]
+    axis.set_major_locator(FixedLocator(ticks))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
 def _label(p: dict) -> str:
     unit = p.get("unit") or ""
     return f"{p['name']} ({unit})" if unit and unit != "1" else p["name"]
@@ -286,6 +306,7 @@ def _fig_parameter(page: _Page, p: dict) -> None:
     ax_e.set_yscale("log")
     ax_e.set_ylabel("attitude error RMS (deg)\naccepted runs")
     ax_e.axhline(CONVERGED_DEG, color="0.5", lw=0.8, ls=":")
+    _plain_log_ticks(ax_e.yaxis, *ax_e.get_ylim())
     ax_e.grid(True, which="both", alpha=0.3)
     ax_e.legend(fontsize=8, loc="best")
     ax_c.set_ylim(-0.05, 1.05)
@@ -401,6 +422,8 @@ def _fig_consistency(page: _Page) -> None:
     ax.plot(line, 3 * line, color="k", lw=0.8, ls="--", label="error = 3 x 1-sigma")
     ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi), xlabel="predicted 1-sigma: RMS of sigma_att (deg)",
            ylabel="attitude error RMS (deg)")
+    _plain_log_ticks(ax.xaxis, lo, hi)
+    _plain_log_ticks(ax.yaxis, lo, hi)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     finite = np.concatenate([r for r in ratios.values() if r.size]) if any(r.size for r in ratios.values()) else []
@@ -412,13 +435,7 @@ def _fig_consistency(page: _Page) -> None:
                          label=f"{m}: median {np.median(r):.2g}")
         axh.axvline(1.0, color="k", lw=1)
         axh.set(xscale="log", xlabel="attitude error RMS / predicted 1-sigma (accepted runs)", ylabel="runs")
-        # the ratios often span less than a decade: matplotlib then labels every minor tick, overprinted
-        from matplotlib.ticker import NullFormatter, ScalarFormatter
-
-        axh.xaxis.set_major_formatter(ScalarFormatter())
-        axh.xaxis.set_minor_formatter(NullFormatter())
-        axh.set_xticks([t for t in (0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0)
-                        if edges[0] <= t <= edges[-1]] or [1.0])
+        _plain_log_ticks(axh.xaxis, edges[0], edges[-1])
         axh.legend(fontsize=8)
         axh.grid(True, which="both", alpha=0.3)
     fig.suptitle("Consistency: the error against the method's own 1-sigma", fontsize=11)
@@ -450,6 +467,7 @@ def _fig_max_cdf(page: _Page) -> None:
     ax.axvline(CONVERGED_DEG, color="0.4", ls=":", lw=1, label=f"{CONVERGED_DEG:g} deg")
     ax.set(xscale="log", ylim=(0, 1.02), xlabel="largest attitude error over the arc (deg)",
            ylabel="fraction of runs at or below")
+    _plain_log_ticks(ax.xaxis, *ax.get_xlim())
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("Largest attitude error: cumulative distribution over the runs", fontsize=11)

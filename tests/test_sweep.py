@@ -370,6 +370,25 @@ def test_long_category_labels_are_shortened_for_the_figures():
     assert len(cut) == 22 and cut.endswith("…")
 
 
+def test_a_log_axis_of_less_than_a_decade_is_labelled_with_plain_numbers_only():
+    """matplotlib labels every minor tick of a log axis spanning less than a decade (3x10^-2, 4x10^-2, ...,
+    overprinted): the sweep figures' log axes carry plain labels at 1, 2, 3, 5 x 10^n and no minor labels."""
+    from matplotlib.figure import Figure
+
+    from smoother.sweep_report import _plain_log_ticks
+
+    for lo, hi, expected in ((0.12, 0.9, ["0.2", "0.3", "0.5"]), (0.03, 0.9, ["0.05", "0.1", "0.2", "0.5"]),
+                             (0.04, 9.0, ["0.05", "0.1", "0.2", "0.5", "1", "2", "5"]),
+                             (0.01, 200.0, ["0.01", "0.1", "1", "10", "100"])):
+        fig = Figure()
+        ax = fig.subplots()
+        ax.set(xscale="log", xlim=(lo, hi))
+        _plain_log_ticks(ax.xaxis, lo, hi)
+        major = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+        minor = [t.get_text() for t in ax.get_xticklabels(minor=True) if t.get_text()]
+        assert major == expected and minor == []
+
+
 def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
     """Seed and solve time, seed candidates started, stages rescued from the filter, re-seeded windows."""
     rescued = {"length_s": 1920.0, "filter_rescue": {"kept": True}}
