@@ -348,6 +348,8 @@ def test_the_shipped_sweeps_load_with_the_sizes_the_docs_give():
     assert mc.draws == 50 and mc.methods == ("smoother",) and dict(mc.fixed)["arc_length_s"] == 3600.0
     assert {d.kind for _, d in mc.distributions} == {"uniform-so3", "uniform-sphere", "uniform"}
     assert dict(mc.distributions)["rate_deg_s"].args == (0.0, 3.0)
+    for path in sorted((ROOT / "cases" / "sweeps").glob("*.toml")):      # every shipped sweep loads and expands
+        assert len(tasks(load_sweep(path))) > 0, path.name
 
 
 def test_every_named_parameter_is_documented():
