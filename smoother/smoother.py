@@ -953,6 +953,23 @@ def raise_field_level(sol: Solution, settings: SmootherSettings, sigma: float) -
     return None, record, f"field error's level not raised: the re-solve at {level:.3g} nT ended {alt.status}"
 
 
+def field_level_warning(record: dict | None) -> str | None:
+    """The warning of an answer whose EM step asks for more field error than `FIELD_LEVEL_MAX` allows, else None.
+
+    Right answers' steps stayed within 1.5x of the prior (28-43 nT from 30 on eight arcs under 3-53 nT of
+    unmodelled field, docs/design/smoother.md); a 6-h arc of a 4U (J_z 0.018 kg m², 3 deg/s, all axes, 58 nT)
+    stepped to 213 nT from a first window that was right for 40 min, then 100-180 deg off for 30 min about the
+    field and right again, at robust chi2/n 1.62 with a 0.28-deg sigma: the field states absorbed the misfit
+    of the part that slid (the light spacecraft's process model lets it: docs/design/smoother.md).
+    """
+    if not record or record.get("em_step_nT", 0.0) <= FIELD_LEVEL_MAX * record["level_nT"]:
+        return None
+    return (f"the answer asks for {record['em_step_nT']:.3g} nT RMS of field the IGRF misses, more than "
+            f"{FIELD_LEVEL_MAX:g}x the case's {record['level_nT']:g} nT: a field that disturbed is rare (a storm, "
+            f"auroral currents); more often part of the fit has left the truth's basin and the field states "
+            f"absorb its misfit, so the sigma may be far too small")
+
+
 def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) -> Found:
     """Raise the field error's level to what the answer says it is, where the readings resolve it.
 
@@ -973,6 +990,9 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
     events = list(found.stats.get("events", [])) + ([event] if event else [])
     stats = dict(found.stats, field_error_level=record, events=events,
                  solve_s=found.stats.get("solve_s", 0.0) + record.get("solve_s", 0.0))
+    warning = field_level_warning(record)
+    if warning is not None:
+        stats["warnings"] = list(stats.get("warnings", [])) + [warning]
     if alt is not None:
         # the re-solve is the answer: its iterations and fit are the run's (its time is added above)
         alt_chi2 = record["chi2_robust"]

@@ -712,6 +712,9 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     est.stats["panels_choice"] = panels_choice
     if records and "field_error_level" in records[0]:
         est.stats["field_error_level"] = records[0]["field_error_level"]
+        warning = sm.field_level_warning(records[0]["field_error_level"])
+        if warning is not None:
+            est.stats.setdefault("warnings", []).append(warning)
     return est
 
 

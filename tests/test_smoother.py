@@ -475,6 +475,9 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
         assert out.stats["iterations"] == out.solution.iterations >= 0
         assert out.stats["solve_s"] == pytest.approx(100.0 + out.solution.solve_s)
         assert "field error's level raised from 30" in out.stats["events"][-1]
+        # a step beyond the cap is warned: a field that disturbed is rare, a fit that slid is not
+        warned = [w for w in out.stats.get("warnings", []) if "asks for" in w]
+        assert len(warned) == (step > sm.FIELD_LEVEL_MAX * settings.field_error_nT)
         before = nlp.to_estimate(sol, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
         after = nlp.to_estimate(out.solution, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
         assert np.all(after > before)

@@ -412,6 +412,7 @@ def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_ke
     # the window's work counts the re-solve's iterations too
     assert est.stats["windows"][0]["iterations"] == before[0] + record["iterations"] and record["iterations"] >= 1
     assert any(e["kind"] == "field error level" for e in est.stats["windows"][0]["events"])
+    assert not est.stats.get("warnings")                                # raised within the cap: no warning
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.1
     # resumed after the last window was lost: the level comes from the first window's checkpoint
