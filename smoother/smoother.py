@@ -120,6 +120,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
     settings = with_step_for(settings, np.vstack([x_start[None], traj]))
     prev: Solution | None = None
     white = False            # the last stage was rigid and its residuals white noise
+    prev_white = False       # the last stage's residuals were white noise, whichever its model
     for i, L in enumerate(lengths):
         sub = arc.slice(t_start_s, t_start_s + L)
         last = i == len(lengths) - 1
@@ -171,7 +172,11 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
             chi2r = sol.chi2_robust(sigma)
             rigid_stage = False
         rescue = None
-        if not sol.success and not last and not rigid_stage and prev is not None and prev.success:
+        # the last stage fitted the noise and this one, grown from it, does not: the propagation led the new
+        # span into another minimum (a 4U at 3 deg/s, holdout-6h draw 1: 1920 s white at 1.00, 3840 s at 1.80,
+        # its attitude 100-180 deg off over 2400-4200 s), rescued as a failed stage is
+        lost = sol.success and prev_white and not rigid_stage and chi2r > white_limit(n_read)
+        if (not sol.success or lost) and not last and not rigid_stage and prev is not None and prev.success:
             # the open-loop propagation from the last stage led the solve astray (the flare case's 1920-s
             # stage ran 60 iterations of O(1) attitude steps): start it again from the filter run on from the
             # last stage, as a window starts.  Only as a rescue: started so on every stage, the filter's drift
@@ -189,6 +194,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
                 if sol_f.success and chi2_f < chi2r:
                     sol, chi2r, rescue["kept"] = sol_f, chi2_f, True
         white = rigid_stage and white_fit          # False after a fallback: the stage is no longer rigid
+        prev_white = sol.success and chi2r <= white_limit(n_read)
         stages.append({"length_s": float(L), "status": sol.status, "iterations": sol.iterations,
                        "chi2": sol.chi2, "chi2_robust": chi2r, "n_readings": n_read, "build_s": sol.build_s,
                        "solve_s": sol.solve_s, "success": sol.success})

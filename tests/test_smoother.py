@@ -267,6 +267,39 @@ def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks
 
 
 @pytest.mark.slow
+def test_a_stage_that_loses_the_white_fit_of_the_last_is_rescued_from_the_filter(tmp_path):
+    """The held-out 6-h sweep's 4U (J_z 0.018 kg m², 3 deg/s, all-axes sampling, 58 nT of unmodelled field), its
+    first 5400 s: the 1920-s stage fits the noise (robust chi2/n 1.00) and the 3840-s stage grown from it by
+    the open-loop propagation converged at 1.80, its attitude 100-180 deg off over 2400-4200 s, and the arc ended
+    accepted 35 deg RMS off with a 0.4-deg sigma.  A successful stage that is not white after a white one is now
+    rescued from the filter as a failed one is: the arc ends white, within 0.5 deg."""
+    from pathlib import Path
+
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+
+    root = Path(__file__).resolve().parents[1]
+    task = [t for t in tasks(load_sweep(root / "cases" / "sweeps" / "holdout-6h.toml")) if t.draw == 1][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path)
+    text = (tmp_path / "case.toml").read_text()
+    start = sim.epoch0.astype("datetime64[s]")
+    arc_table = f'\n[arc]\nstart = "{start}Z"\nstop = "{start + np.timedelta64(5400, "s")}Z"\n'
+    (tmp_path / "case.toml").write_text(text.replace('telemetry = "telemetry.csv"\n',
+                                                     'telemetry = "telemetry.csv"\n' + arc_table, 1))
+    case = load_case(tmp_path / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "truth.csv")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    rescued = [s for a in est.stats["attempts"] for s in a["stages"] if s.get("filter_rescue", {}).get("kept")]
+    assert rescued and rescued[0]["filter_rescue"]["propagated_status"] == "Solve_Succeeded", rescued
+    assert est.stats["chi2_robust"] < 1.1 and not any("asks for" in w for w in est.stats.get("warnings", []))
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.5
+
+
+@pytest.mark.slow
 def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter(monkeypatch):
     """The shipped flare case, its 1920-s stage (random walks) started from the 960-s stage's open-loop
     propagation and stopped unfinished (the propagated solve held to 2 iterations: Maximum_Iterations_Exceeded):
