@@ -175,7 +175,7 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         # the last stage fitted the noise and this one, grown from it, does not: the propagation led the new
         # span into another minimum (a 4U at 3 deg/s, holdout-6h draw 1: 1920 s white at 1.00, 3840 s at 1.80,
         # its attitude 100-180 deg off over 2400-4200 s), rescued as a failed stage is
-        lost = sol.success and prev_white and not rigid_stage and chi2r > white_limit(n_read)
+        lost = sol.success and prev_white and chi2r > white_limit(n_read)
         if (not sol.success or lost) and not last and not rigid_stage and prev is not None and prev.success:
             # the open-loop propagation from the last stage led the solve astray (the flare case's 1920-s
             # stage ran 60 iterations of O(1) attitude steps): start it again from the filter run on from the
