@@ -253,7 +253,6 @@ def test_arc_outside_the_telemetry(tmp_path):
     assert info.value.path == case.path and info.value.line == line_of(text, "[arc]")
 
 
-
 def test_an_arc_too_short_for_its_unknowns(tmp_path):
     """Fewer than ``min_per_axis`` readings of an axis (`pipeline.build_arc` asks for the calibration's
     `MIN_AXIS_READINGS`): refused naming the file, or the case's [arc] when it made the arc that short."""
@@ -270,6 +269,7 @@ def test_an_arc_too_short_for_its_unknowns(tmp_path):
     with pytest.raises(CaseError, match="holds 4 readings of x") as info:
         case.load_telemetry(min_per_axis=8)
     assert info.value.path == case.telemetry_path and "\n" not in str(info.value)
+
 
 @pytest.mark.parametrize("inertia, expected", [
     ("[0.1, -0.2, 0.3]", "not positive definite"),

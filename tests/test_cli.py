@@ -121,6 +121,7 @@ def test_an_arc_too_short_is_one_line_before_estimating(tmp_path, capsys, argv):
     assert f"{p}:" in err and "holds 5 readings of x, 5 of y and 5 of z: at least 8 of each axis" in err
     assert not (tmp_path / "out").exists()                            # nothing written
 
+
 @pytest.mark.parametrize("command", ["run", "report", "check"])
 def test_a_bad_counts_file_fails_before_estimating(tmp_path, capsys, command):
     p = make_case(tmp_path, CASE + '\n[detector]\ncounts = "counts.csv"\n')
@@ -130,6 +131,7 @@ def test_a_bad_counts_file_fails_before_estimating(tmp_path, capsys, command):
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert f"{tmp_path / 'counts.csv'}:3: column 'counts': expected a number, got 'abc'" in err
     assert not (tmp_path / "out").exists()
+
 
 def test_missing_case_file(tmp_path, capsys):
     assert cli.main(["check", str(tmp_path / "nope.toml")]) == 2
