@@ -380,12 +380,18 @@ def _make_interval_functions(inertia: dyn.Inertia, S: int, P: int, normals: tupl
     fe = ca.SX.sym("fe", 3)
     x = x0
     xs_end, slopes = [x0], []
+
+    def faces_over(p):
+        """The faces' dipole over step p, Sun direction and illumination linear over the step (a penumbra
+        lasts ~10 s): a function of the state and the step's fraction s."""
+        def extra(xx, s):
+            return dyn.panel_dipole(xx[:4], (1 - s) * sun[:, p] + s * sun[:, p + 1],
+                                    (1 - s) * lit[p] + s * lit[p + 1], d, normals)
+        return extra
+
     extra = None
     for p in range(P):
-        if nf:      # Sun direction and illumination linear over the step (a penumbra lasts ~10 s)
-            def extra(xx, s, p=p):
-                return dyn.panel_dipole(xx[:4], (1 - s) * sun[:, p] + s * sun[:, p + 1],
-                                        (1 - s) * lit[p] + s * lit[p + 1], d, normals)
+        extra = faces_over(p) if nf else None
         m_x = m + extra(x, 0.0) if nf else m
         k1 = dyn.state_derivative(x, m_x, b[:, p], r[:, p], tau, inertia)
         x = dyn.rk4_step(x, h, m, b[:, p], b[:, p + 1], r[:, p], r[:, p + 1], tau, inertia, k1=k1,

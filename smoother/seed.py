@@ -349,9 +349,9 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     part, pr, L = sub, prop, settings.subarc_s
     x0, m = decode(z[0])
     states = propagate(x0[None], pr, m[None], inertia)
-    k, cc, rss = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
-    return SeedResult(t0_s=float(t0), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(rss[0]),
-                      rms=float(np.sqrt(rss[0] / part.n)), history=history, candidates=z,
+    k, cc, squares = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
+    return SeedResult(t0_s=float(t0), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(squares[0]),
+                      rms=float(np.sqrt(squares[0] / part.n)), history=history, candidates=z,
                       wall_s=time.perf_counter() - t_start, evaluations=n_eval, covered_s=float(L))
 
 

@@ -19,7 +19,6 @@ from smoother.pointing import (
     read_pointing_csv,
     write_pointing_csv,
 )
-from smoother.results import Estimate, ParameterSeries
 from smoother.times import add_seconds
 
 EPOCH = np.datetime64("2024-02-22T22:25:00", "ns")
