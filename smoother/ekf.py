@@ -92,6 +92,10 @@ SEED_SIGMA = {"att_rad": 0.1, "rate_rad_s": math.radians(0.1), "dipole_Am2": 0.0
 #: dipole (a 6U cubesat's residual dipole is ~0.01-0.05 A m^2), and the bias drift away from the arc mean.
 BLIND_SIGMA = {"att_perp_rad": math.radians(2.0), "rate_floor_rad_s": math.radians(0.02), "dipole_Am2": 0.03,
                "bias_drift_nT": 100.0}
+#: Largest rate a blind start's fit may step to, rad/s: its residuals are differences of unit vectors, bounded,
+#: so where no rate fits (a rate the body-field samples alias) Levenberg-Marquardt can wander to any rate;
+#: 30 deg/s turns the field 90 deg between two samples of one axis at the flight cadence (3 s).
+BLIND_MAX_RATE_RAD_S = math.radians(30.0)
 #: Initial 1-sigma of the published blind start (identity, zero rate; ``start_bank = "off"``).  1 rad is as
 #: large as a small-angle error state can honestly mean; a true error near 180 deg is outside it.
 IDENTITY_SIGMA = {"att_rad": 1.0, "rate_rad_s": math.radians(2.0), "dipole_Am2": 0.05, "bias_nT": 500.0}
@@ -654,52 +658,54 @@ def filter_bank(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0
                         nis=np.empty(stop), used=np.zeros(stop, dtype=bool)) for _ in range(K)]
     x, P = np.array(x0, dtype=float), np.array(P0, dtype=float)
     rejected = np.zeros(K, dtype=int)
-    for i in range(stop):
-        Phi_tot = np.broadcast_to(eye, (K, n_err, n_err)).copy()
-        if i > 0:
-            for j in range(at[i - 1], at[i]):
-                h = tg[j + 1] - tg[j]
-                if h <= 0:
-                    continue
-                decay = math.exp(-h / model.field_tau_s)
-                xn, phi, gam = predict(x.T, h, b[j], b[j + 1], r[j], r[j + 1], sun[j], lit[j], decay)
-                phi = phi.full().reshape(n_err, K, n_err).transpose(1, 0, 2)
-                gam = gam.full().reshape(n_err, K, 3).transpose(1, 0, 2)
-                D = np.diag(d_rate * h)
-                Q = (var_tau / h) * gam @ gam.transpose(0, 2, 1) + 0.5 * (phi @ D @ phi.transpose(0, 2, 1) + D)
-                if var_f:
-                    Q[:, L.field, L.field] += np.eye(3) * var_f * (1.0 - decay * decay)
-                P = phi @ P @ phi.transpose(0, 2, 1) + Q
-                P = 0.5 * (P + P.transpose(0, 2, 1))
-                x = xn.full().T.copy()
-                Phi_tot = phi @ Phi_tot
-        for m in range(K):
-            H_[m].x_pred[i], H_[m].P_pred[i], H_[m].Phi[i] = x[m], P[m], Phi_tot[m]
-        hx, Hx = measure(x.T, bg[i], onehot[i], k)
-        Hm = Hx.full().reshape(K, n_err)
-        nu = y[i] - hx.full().ravel()
-        PH = np.einsum("kij,kj->ki", P, Hm)
-        S = np.einsum("ki,ki->k", Hm, PH) + R
-        d2 = nu * nu / S
-        use = (d2 <= gate2) | (rejected >= GATE_MAX_CONSECUTIVE)
-        Kg = PH / S[:, None]
-        dx = Kg * (nu * use)[:, None]
-        q_new = np.asarray(att.multiply(att.from_rotvec(dx[:, TH]), x[:, 0:4]))
-        x[:, 0:4] = q_new / np.linalg.norm(q_new, axis=1, keepdims=True)
-        x[:, 4:] += dx[:, 3:]
-        IKH = eye[None] - Kg[:, :, None] * Hm[:, None, :]
-        P_new = IKH @ P @ IKH.transpose(0, 2, 1) + R * Kg[:, :, None] * Kg[:, None, :]
-        P = np.where(use[:, None, None], 0.5 * (P_new + P_new.transpose(0, 2, 1)), P)
-        rejected = np.where(use, 0, rejected + 1)
-        for m in range(K):
-            H_[m].innovation[i], H_[m].innovation_var[i], H_[m].nis[i] = nu[m], S[m], d2[m]
-            H_[m].used[i] = use[m]
-            H_[m].x_filt[i], H_[m].P_filt[i] = x[m], P[m]
-        bad = ~(np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2)))
-        if bad.any():   # a diverged member: freeze it at a harmless state, its likelihood is −inf
-            for m in np.flatnonzero(bad):
-                H_[m].innovation_var[i:] = np.nan
-            x[bad], P[bad] = x0[bad], P0[bad]
+    # a member that diverges overflows on its way to inf and NaN, which the loop detects and freezes
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i in range(stop):
+            Phi_tot = np.broadcast_to(eye, (K, n_err, n_err)).copy()
+            if i > 0:
+                for j in range(at[i - 1], at[i]):
+                    h = tg[j + 1] - tg[j]
+                    if h <= 0:
+                        continue
+                    decay = math.exp(-h / model.field_tau_s)
+                    xn, phi, gam = predict(x.T, h, b[j], b[j + 1], r[j], r[j + 1], sun[j], lit[j], decay)
+                    phi = phi.full().reshape(n_err, K, n_err).transpose(1, 0, 2)
+                    gam = gam.full().reshape(n_err, K, 3).transpose(1, 0, 2)
+                    D = np.diag(d_rate * h)
+                    Q = (var_tau / h) * gam @ gam.transpose(0, 2, 1) + 0.5 * (phi @ D @ phi.transpose(0, 2, 1) + D)
+                    if var_f:
+                        Q[:, L.field, L.field] += np.eye(3) * var_f * (1.0 - decay * decay)
+                    P = phi @ P @ phi.transpose(0, 2, 1) + Q
+                    P = 0.5 * (P + P.transpose(0, 2, 1))
+                    x = xn.full().T.copy()
+                    Phi_tot = phi @ Phi_tot
+            for m in range(K):
+                H_[m].x_pred[i], H_[m].P_pred[i], H_[m].Phi[i] = x[m], P[m], Phi_tot[m]
+            hx, Hx = measure(x.T, bg[i], onehot[i], k)
+            Hm = Hx.full().reshape(K, n_err)
+            nu = y[i] - hx.full().ravel()
+            PH = np.einsum("kij,kj->ki", P, Hm)
+            S = np.einsum("ki,ki->k", Hm, PH) + R
+            d2 = nu * nu / S
+            use = (d2 <= gate2) | (rejected >= GATE_MAX_CONSECUTIVE)
+            Kg = PH / S[:, None]
+            dx = Kg * (nu * use)[:, None]
+            q_new = np.asarray(att.multiply(att.from_rotvec(dx[:, TH]), x[:, 0:4]))
+            x[:, 0:4] = q_new / np.linalg.norm(q_new, axis=1, keepdims=True)
+            x[:, 4:] += dx[:, 3:]
+            IKH = eye[None] - Kg[:, :, None] * Hm[:, None, :]
+            P_new = IKH @ P @ IKH.transpose(0, 2, 1) + R * Kg[:, :, None] * Kg[:, None, :]
+            P = np.where(use[:, None, None], 0.5 * (P_new + P_new.transpose(0, 2, 1)), P)
+            rejected = np.where(use, 0, rejected + 1)
+            for m in range(K):
+                H_[m].innovation[i], H_[m].innovation_var[i], H_[m].nis[i] = nu[m], S[m], d2[m]
+                H_[m].used[i] = use[m]
+                H_[m].x_filt[i], H_[m].P_filt[i] = x[m], P[m]
+            bad = ~(np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2)))
+            if bad.any():   # a diverged member: freeze it at a harmless state, its likelihood is −inf
+                for m in np.flatnonzero(bad):
+                    H_[m].innovation_var[i:] = np.nan
+                x[bad], P[bad] = x0[bad], P0[bad]
     return H_
 
 
@@ -894,7 +900,14 @@ def blind_hypotheses(arc: Arc, calibration: ScaleCalibration, k: float, inertia:
         out[:, 0] = ub[0] - np.asarray(att.rotate(x[:, :4], ug[0]))
         xt = x.T
         for i in range(1, len(tw)):
-            xt = f(xt, tw[i] - tw[i - 1], zero, bg[i - 1], bg[i], rw[i - 1], rw[i], zero).full()
+            # steps no longer than the filter's (the vectors lie further apart where the calibration
+            # dropped readings); field and position linear over the interval
+            n_sub = max(1, math.ceil((tw[i] - tw[i - 1]) / settings.max_step_s - 1e-9))
+            h = (tw[i] - tw[i - 1]) / n_sub
+            for sub in range(n_sub):
+                u0, u1 = sub / n_sub, (sub + 1) / n_sub
+                xt = f(xt, h, zero, (1 - u0) * bg[i - 1] + u0 * bg[i], (1 - u1) * bg[i - 1] + u1 * bg[i],
+                       (1 - u0) * rw[i - 1] + u0 * rw[i], (1 - u1) * rw[i - 1] + u1 * rw[i], zero).full()
             xt[:4] /= np.linalg.norm(xt[:4], axis=0, keepdims=True)
             out[:, i] = ub[i] - np.asarray(att.rotate(xt[:4].T, ug[i]))
         return out.reshape(len(x), -1)
@@ -916,7 +929,8 @@ def blind_hypotheses(arc: Arc, calibration: ScaleCalibration, k: float, inertia:
             dw = -np.linalg.solve(A, np.einsum("pni,pn->pi", J, res)[..., None])[..., 0]
             res_new = residuals(w + dw, q_)
             cost_new = np.sum(res_new * res_new, axis=1)
-            ok = cost_new < cost
+            with np.errstate(invalid="ignore"):
+                ok = (cost_new < cost) & (np.linalg.norm(w + dw, axis=1) <= BLIND_MAX_RATE_RAD_S)
             w[ok], res[ok], cost[ok] = w[ok] + dw[ok], res_new[ok], cost_new[ok]
             lam = np.where(ok, lam * 0.3, lam * 10.0)
         s2 = cost / max(res.shape[1] - 3, 1)

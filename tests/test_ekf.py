@@ -372,6 +372,22 @@ def test_blind_hypotheses_bracket_the_truth(clean_run):
         assert np.allclose(np.linalg.norm(h.x0[:4]), 1.0) and np.all(np.linalg.eigvalsh(h.P0) > 0)
 
 
+def test_blind_hypotheses_step_through_the_gaps_between_sparse_field_vectors(clean_run):
+    """Where the first rate window holds too few body-field vectors the fit takes the first six, however far
+    apart (here 5 within 6 s, then one after a 400-s gap); each interval is integrated in the filter's steps,
+    not in one RK4 step across the gap (which gave NaN covariances and a LinAlgError at 12 deg/s).  The rate
+    across such a gap is a guess (wrapped turns), the attitude about the first field direction still brackets."""
+    sim, arc, _, _ = clean_run
+    sparse = arc.mask((arc.t_s <= 7.0) | (arc.t_s >= 407.0))
+    cal = calibrate_scale(arc)
+    s = EkfSettings()
+    hyps = blind_hypotheses(sparse, cal, cal.k, INERTIA, s)
+    for h in hyps:
+        assert np.all(np.isfinite(h.x0)) and np.all(np.isfinite(h.P0)) and np.all(np.linalg.eigvalsh(h.P0) > 0)
+    err = np.array([np.degrees(att.error_angle_rad(h.x0[:4], sim.q[0])) for h in hyps])
+    assert err.min() < 180.0 / s.roll_hypotheses + 2.0
+
+
 @pytest.fixture(scope="module")
 def blind_run():
     sim = simulate(CLEAN.replace(run={"duration_s": 900.0, "seed": 7}, initial={"random": True,
