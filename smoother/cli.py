@@ -3,7 +3,8 @@
 Every user mistake (`smoother.errors.SmootherError`) is printed as one line
 ``smoother: error: <message>`` on stderr and ends the command with the
 error's exit code (2 for bad input, 3 for a failed solver); Ctrl-C ends it
-with 130.  ``--debug`` shows the traceback instead.  Heavy modules (CasADi,
+with 130; anything else is a bug, printed as one line ``smoother: internal error: ...``
+naming where it happened, exit code 4.  ``--debug`` shows the traceback instead.  Heavy modules (CasADi,
 SGP4, IGRF) are imported inside the commands, so ``smoother --help`` and
 ``smoother settings`` start fast.
 """
@@ -14,6 +15,7 @@ import argparse
 import importlib
 import re
 import sys
+import traceback
 from pathlib import Path
 
 from . import __version__
@@ -258,6 +260,14 @@ def main(argv: list[str] | None = None) -> int:
         where = f": {exc.filename}" if exc.filename else ""
         print(f"smoother: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
+    except Exception as exc:  # a bug, not the user's mistake: one line, the traceback with --debug
+        if args.debug:
+            raise
+        frame = traceback.extract_tb(exc.__traceback__)[-1]
+        print(f"smoother: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
+              f"({Path(frame.filename).name}:{frame.lineno}; run again with --debug for the traceback, and "
+              f"please report it)", file=sys.stderr)
+        return 4
 
 
 def _one_line(message: str) -> str:

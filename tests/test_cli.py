@@ -148,6 +148,19 @@ def test_keyboard_interrupt_is_one_line(monkeypatch, capsys, tmp_path):
     assert capsys.readouterr().err == "smoother: interrupted\n"
 
 
+def test_a_bug_is_one_line_naming_where_and_the_traceback_is_there_with_debug(monkeypatch, capsys, tmp_path):
+    def broken(args):
+        return [][1]
+
+    monkeypatch.setattr(cli, "cmd_check", broken)
+    assert cli.main(["check", str(tmp_path / "x.toml")]) == 4
+    err = capsys.readouterr().err
+    assert err.startswith("smoother: internal error: IndexError: list index out of range (test_cli.py:")
+    assert err.count("\n") == 1 and "Traceback" not in err and "--debug" in err
+    with pytest.raises(IndexError):
+        cli.main(["--debug", "check", str(tmp_path / "x.toml")])
+
+
 def test_usage_errors_and_version(capsys):
     assert cli.main([]) == 2
     assert cli.main(["--version"]) == 0
