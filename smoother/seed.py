@@ -20,6 +20,7 @@ import shutil
 import tempfile
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -28,7 +29,7 @@ from scipy.optimize import differential_evolution
 
 from . import attitude as att
 from . import dynamics as dyn
-from .arc import Arc
+from .arc import Arc, noise_sigma_from_data
 from .settings import SeedSettings
 
 
@@ -269,6 +270,8 @@ class SeedResult:
     wall_s: float = 0.0
     evaluations: int = 0
     covered_s: float = 0.0
+    max_rate_deg_s: float = 0.0     # the rate bound of the search that found it (`search`)
+    notes: list = field(default_factory=list)      # what `search` did beyond one search, for the events
 
     @property
     def bias_nT(self) -> np.ndarray:
@@ -287,8 +290,44 @@ def decode(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([q, w], axis=-1), z[..., 6:9]
 
 
-def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None) -> SeedResult:
-    """Find the basin of the truth with no initial guess.
+#: A polished seed candidate whose RMS on the sub-arc exceeds this many reading sigmas is not worth a solve
+#: (right basins measured at 1.0-1.3 sigma, the flare case's defects included).
+SEED_RMS_HOPELESS = 4.0
+#: How many times `search` may double its rate bounds when nothing within them fits (5 -> 10 -> 20 deg/s).
+RATE_WIDENINGS = 2
+
+
+def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
+           sigma: float | None = None) -> SeedResult:
+    """`search_once`; where even its best does not fit the sub-arc, again with the rate bounds doubled.
+
+    A best candidate beyond `SEED_RMS_HOPELESS` reading sigmas RMS (``sigma``, default the arc's or the
+    data's own) means nothing within the bounds fits the sub-arc: most often a tumble faster than they
+    allow (a 1-h arc at 12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92
+    sigma and 0.24 deg from the truth within 10).  The bounds are doubled up to `RATE_WIDENINGS` times
+    while the best stays hopeless, and a wider search is kept only if its best fits: an arc whose
+    readings the bounds serve is searched exactly as before.  The result's ``max_rate_deg_s`` is the
+    bound of the search kept, its wall and evaluations count every search, ``notes`` tell what was done.
+    """
+    sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
+    sd = search_once(arc, inertia, settings, progress)
+    wall, evals, wide, notes = sd.wall_s, sd.evaluations, settings, []
+    for _ in range(RATE_WIDENINGS):
+        if sd.rms <= SEED_RMS_HOPELESS * sigma:
+            break
+        wide = dataclasses.replace(wide, max_rate_deg_s=2.0 * wide.max_rate_deg_s)
+        notes.append(f"the search's best fits its {sd.covered_s:.0f}-s sub-arc at {sd.rms / sigma:.3g} sigma "
+                     f"RMS: searching rates up to {wide.max_rate_deg_s:g} deg/s a component")
+        other = search_once(arc, inertia, wide, progress)
+        wall, evals = wall + other.wall_s, evals + other.evaluations
+        if other.rms <= SEED_RMS_HOPELESS * sigma:
+            sd = other
+            notes.append(f"the wider search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
+    return dataclasses.replace(sd, wall_s=wall, evaluations=evals, notes=notes)
+
+
+def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None) -> SeedResult:
+    """Find the basin of the truth with no initial guess, within the rate bounds of ``settings``.
 
     1. DE over attitude and rate (6-D, no dipole) on the first ``subarc_s``:
        short enough that the dipole torque has not yet acted much and the
@@ -352,7 +391,8 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     k, cc, squares = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
     return SeedResult(t0_s=float(t0), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(squares[0]),
                       rms=float(np.sqrt(squares[0] / part.n)), history=history, candidates=z,
-                      wall_s=time.perf_counter() - t_start, evaluations=n_eval, covered_s=float(L))
+                      wall_s=time.perf_counter() - t_start, evaluations=n_eval, covered_s=float(L),
+                      max_rate_deg_s=settings.max_rate_deg_s)
 
 
 def _distinct_polished(z: np.ndarray, c: np.ndarray, angle_deg: float = 2.0,

@@ -32,6 +32,7 @@ from .nlp import (
 )
 from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG, weak_axis
 from .results import Estimate
+from .seed import SEED_RMS_HOPELESS
 from .settings import SmootherSettings
 
 
@@ -292,10 +293,13 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     from . import seed as seedmod
 
     dipole = choose_model(settings, arc.duration_s)
-    sd = seed_result if seed_result is not None else seedmod.search(arc, inertia, seed_settings, progress=progress)
-    seed_wall, seed_evals = sd.wall_s, sd.evaluations
     search = Search(arc, inertia, sigma, dipole, progress)
     events, attempts = search.events, search.attempts
+    sd = seed_result if seed_result is not None else \
+        seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma)
+    events.extend(sd.notes)
+    seed_settings = dataclasses.replace(seed_settings, max_rate_deg_s=sd.max_rate_deg_s)   # as wide as it searched
+    seed_wall, seed_evals = sd.wall_s, sd.evaluations
     chooser = PanelsChoice(arc, inertia, sd, events)
     failed = FailedFits()
     best = None
@@ -321,12 +325,21 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
                                                 subarc_s=1.5 * seed_settings.subarc_s,
                                                 generations=int(1.5 * seed_settings.generations))
-            sd = seedmod.search(arc, inertia, seed_settings, progress=progress)
+            sd = seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma)
+            events.extend(sd.notes)
+            seed_settings = dataclasses.replace(seed_settings, max_rate_deg_s=sd.max_rate_deg_s)
             seed_wall += sd.wall_s
             seed_evals += sd.evaluations
             tried = 0
             cand = sd
-        start = Initial(x_nodes=cand.x0[None], k=cand.k, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
+        k0 = cand.k
+        if not k0 > 0:
+            # the sub-arc's best fit with k >= 0 is k = 0: the candidate's field does not follow the readings (a
+            # rate beyond the search's bounds); a zero scale is no start, so the readings' own scale starts it
+            k0 = scale_guess(arc)
+            events.append(f"seed candidate {attempt} fits the sub-arc only with k = 0: started at the readings' "
+                          f"scale {k0:.3g}")
+        start = Initial(x_nodes=cand.x0[None], k=k0, c_knots=cand.c[None], m_knots=cand.m_body_Am2[None])
         chooser.seed = sd
         failed.begin()
         sol, stages = search.solve_from(settings, start, cand.covered_s, resolve=chooser, failed=failed)
@@ -648,9 +661,17 @@ def distinct_white_fits(white_fits: list, q_answer: np.ndarray) -> dict | None:
     return far
 
 
-#: A polished seed candidate whose RMS on the sub-arc exceeds this many reading sigmas is not worth a solve
-#: (right basins measured at 1.0-1.3 sigma, the flare case's defects included).
-SEED_RMS_HOPELESS = 4.0
+def scale_guess(arc: Arc) -> float:
+    """A rough k from the readings alone: their spread about each axis' mean against a tumbling field's.
+
+    A component of a field of magnitude |B| turning every way has RMS |B|/sqrt(3) about its mean; the
+    readings' is k times that.  Only a start for the solver where a seed candidate gives none.
+    """
+    spread = np.sqrt(np.mean([np.var(arc.y[arc.axis == a]) for a in range(3) if np.any(arc.axis == a)]))
+    field = np.sqrt(np.mean(np.sum(arc.b_gcrf_nT ** 2, axis=1)) / 3.0)
+    return float(spread / field) if spread > 0 else 1.0
+
+
 
 
 #: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones

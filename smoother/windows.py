@@ -574,7 +574,7 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
     """
     from .seed import search
 
-    first_seed = search(first, inertia, seed_settings)
+    first_seed = search(first, inertia, seed_settings, sigma=sigma)
     resolved, record = sm.choose_panels(first, inertia, settings, first_seed)
     found = None
     if record["chosen"] == "walk":

@@ -5,6 +5,7 @@ compiled step giving the same states to the last bit.
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 
@@ -91,3 +92,40 @@ def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_b
         got[jit] = sd.propagate(x0, prop, m, inertia)
         assert sd.step_compiled(inertia) == (jit == "1" and shutil.which("gcc") is not None)
     assert np.array_equal(got["1"], got["0"])
+
+
+def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_are_searched_as_before(tmp_path):
+    """At 12 deg/s (6, -4, 9 a component) nothing within the default 5 deg/s a component fits the sub-arc;
+    `search` doubles the bounds (once or twice: here the 10-deg/s search missed, the 20-deg/s one found it)
+    and finds the truth's basin.  The flare case, whose search's best fits its sub-arc, is searched by one
+    search, the same as `search_once`'s to the last bit.  (The tests' 0.64-deg/s short case is not: its
+    best fits at 23 sigma, and the wider search finds a better fit.)"""
+    from smoother.case import load_case
+    from smoother.pipeline import build_arc
+    from smoother.seed import SEED_RMS_HOPELESS, search, search_once
+    from smoother.settings import SeedSettings
+    from smoother.simulator import simulate_spec
+    from smoother.telemetry import read_truth
+    from test_nlp import SPEC
+
+    (tmp_path / "spec.toml").write_text(SPEC.format(duration=300.0).replace(
+        "omega_deg_s = [0.46, 0.13, 0.42]", "omega_deg_s = [6.0, -4.0, 9.0]"))
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    inertia, settings = dyn.Inertia(case.inertia_kg_m2), SeedSettings()
+    narrow = search_once(arc, inertia, settings)
+    assert narrow.rms > SEED_RMS_HOPELESS * 1.0
+    found = search(arc, inertia, settings, sigma=1.0)
+    assert found.max_rate_deg_s in (10.0, 20.0) and found.rms < 1.5 and found.notes[-1].endswith("kept")
+    assert found.wall_s > narrow.wall_s and found.evaluations > narrow.evaluations
+    i = int(np.searchsorted(truth.t_s, found.t0_s - 1e-6))
+    assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[i])) < 2.0
+    assert np.degrees(np.linalg.norm(found.x0[4:] - truth.omega_body_rad_s[i])) < 0.1
+
+    flare = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
+    arc, inertia = build_arc(flare), dyn.Inertia(flare.inertia_kg_m2)
+    plain, once = search(arc, inertia, settings, sigma=1.0), search_once(arc, inertia, settings)
+    assert once.rms < 1.5 and plain.notes == [] and plain.max_rate_deg_s == settings.max_rate_deg_s
+    np.testing.assert_array_equal(plain.x0, once.x0)
+    np.testing.assert_array_equal(plain.candidates, once.candidates)
