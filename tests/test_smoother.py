@@ -300,6 +300,32 @@ def test_a_stage_that_loses_the_white_fit_of_the_last_is_rescued_from_the_filter
 
 
 @pytest.mark.slow
+def test_a_tumble_beyond_the_searchs_rate_bounds_is_reconstructed(tmp_path):
+    """The shipped flare case's spacecraft, orbit and defects tumbling at 12.4 deg/s (6, -4, 9 a component,
+    beyond the search's default 5 deg/s), its first 20 min: the search is made again with wider bounds, and
+    the arc ends accepted within 0.3 deg RMS (the whole hour: 0.07 deg).  Until 08bfb7c every search failed,
+    a zero-k candidate ended the run in a ZeroDivisionError, and the filter's blind starts in a LinAlgError."""
+    from pathlib import Path
+
+    from smoother.simulator import simulate_spec
+
+    root = Path(__file__).resolve().parents[1]
+    spec = (root / "cases" / "avion-2024-02-22-flare" / "spec.toml").read_text()
+    fast = spec.replace("omega_deg_s = [0.12, -0.08, 1.5]", "omega_deg_s = [6.0, -4.0, 9.0]").replace(
+        "duration_s = 3600.0", "duration_s = 1200.0")
+    assert fast.count("6.0, -4.0, 9.0") == 1 and "duration_s = 1200.0" in fast
+    (tmp_path / "spec.toml").write_text(fast)
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    assert any("searching rates up to" in e for e in est.stats["events"]), est.stats["events"]
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
+
+
+@pytest.mark.slow
 def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter(monkeypatch):
     """The shipped flare case, its 1920-s stage (random walks) started from the 960-s stage's open-loop
     propagation and stopped unfinished (the propagated solve held to 2 iterations: Maximum_Iterations_Exceeded):
