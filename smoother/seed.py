@@ -271,6 +271,7 @@ class SeedResult:
     evaluations: int = 0
     covered_s: float = 0.0
     max_rate_deg_s: float = 0.0     # the rate bound of the search that found it (`search`)
+    widenings: int = 0              # the searches `search` made with wider bounds, kept or not
     notes: list = field(default_factory=list)      # what `search` did beyond one search, for the events
 
     @property
@@ -311,10 +312,9 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     """
     sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
     sd = search_once(arc, inertia, settings, progress)
-    wall, evals, wide, notes = sd.wall_s, sd.evaluations, settings, []
-    for _ in range(RATE_WIDENINGS):
-        if sd.rms <= SEED_RMS_HOPELESS * sigma:
-            break
+    wall, evals, wide, notes, widenings = sd.wall_s, sd.evaluations, settings, [], 0
+    while widenings < RATE_WIDENINGS and sd.rms > SEED_RMS_HOPELESS * sigma:
+        widenings += 1
         wide = dataclasses.replace(wide, max_rate_deg_s=2.0 * wide.max_rate_deg_s)
         notes.append(f"the search's best fits its {sd.covered_s:.0f}-s sub-arc at {sd.rms / sigma:.3g} sigma "
                      f"RMS: searching rates up to {wide.max_rate_deg_s:g} deg/s a component")
@@ -323,7 +323,7 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
         if other.rms <= SEED_RMS_HOPELESS * sigma:
             sd = other
             notes.append(f"the wider search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
-    return dataclasses.replace(sd, wall_s=wall, evaluations=evals, notes=notes)
+    return dataclasses.replace(sd, wall_s=wall, evaluations=evals, notes=notes, widenings=widenings)
 
 
 def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None) -> SeedResult:

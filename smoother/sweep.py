@@ -95,6 +95,8 @@ _TAIL_COLUMNS = (
     # what the method saw of its own answer: the robust chi2/n its acceptance test read, and the fraction of
     # readings above the observability verdict's limit about their weakest axis (`observability.assess`)
     "chi2_robust", "weak_fraction",
+    # the DE searches made again with wider rate bounds because nothing within them fitted (`seed.search`)
+    "seed_widenings",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -784,7 +786,8 @@ def _solver_columns(stats: dict) -> dict:
             "rescued_stages": sum(bool(st.get("filter_rescue", {}).get("kept")) for st in stages),
             "reseeds": sum(e.get("kind") == "re-seed" for e in stats.get("events", []) if isinstance(e, dict))
             if windows else None,
-            "model": None if windows else _answer_model(stats)}
+            "model": None if windows else _answer_model(stats),
+            "seed_widenings": stats.get("seed", {}).get("widenings")}
 
 
 def _answer_model(stats: dict) -> str:

@@ -284,7 +284,8 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     sol = nlp.solve(sub, inertia, settings, model, init, sigma, layout=layout, warm=True)
     chi2r = sol.chi2_robust(sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
-    info = {"seed_s": found.stats["seed"]["wall_s"], "seed_attempts": len(found.stats["attempts"]),
+    info = {"seed_s": found.stats["seed"]["wall_s"], "seed_widenings": found.stats["seed"]["widenings"],
+            "seed_attempts": len(found.stats["attempts"]),
             "seed_events": found.stats["events"], "max_step_s": settings.max_step_s}
     return sol, chi2r, accepted, info
 
@@ -737,7 +738,8 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
         "chi2_robust": float(np.mean(np.minimum((res / sigma) ** 2, 25.0))),
         "iterations": int(sum(r["iterations"] for r in records)),
         "wall_s": time.perf_counter() - t_all, "resumed_windows": n_resumed,
-        "seed": {"wall_s": float(sum(r.get("seed_s", 0.0) for r in records))},
+        "seed": {"wall_s": float(sum(r.get("seed_s", 0.0) for r in records)),
+                 "widenings": int(sum(r.get("seed_widenings", 0) for r in records))},
     }
     success = n_ok == len(windows)
     status = "Solve_Succeeded (all windows accepted)" if success else \

@@ -118,6 +118,7 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     assert narrow.rms > SEED_RMS_HOPELESS * 1.0
     found = search(arc, inertia, settings, sigma=1.0)
     assert found.max_rate_deg_s in (10.0, 20.0) and found.rms < 1.5 and found.notes[-1].endswith("kept")
+    assert found.widenings == {10.0: 1, 20.0: 2}[found.max_rate_deg_s]
     assert found.wall_s > narrow.wall_s and found.evaluations > narrow.evaluations
     i = int(np.searchsorted(truth.t_s, found.t0_s - 1e-6))
     assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[i])) < 2.0
@@ -126,6 +127,7 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     flare = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
     arc, inertia = build_arc(flare), dyn.Inertia(flare.inertia_kg_m2)
     plain, once = search(arc, inertia, settings, sigma=1.0), search_once(arc, inertia, settings)
-    assert once.rms < 1.5 and plain.notes == [] and plain.max_rate_deg_s == settings.max_rate_deg_s
+    assert once.rms < 1.5 and plain.notes == [] and plain.widenings == 0
+    assert plain.max_rate_deg_s == settings.max_rate_deg_s
     np.testing.assert_array_equal(plain.x0, once.x0)
     np.testing.assert_array_equal(plain.candidates, once.candidates)

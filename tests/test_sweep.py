@@ -392,19 +392,22 @@ def test_a_log_axis_of_less_than_a_decade_is_labelled_with_plain_numbers_only():
 
 
 def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
-    """Seed and solve time, seed candidates started, stages rescued from the filter, re-seeded windows."""
+    """Seed and solve time, seed candidates started, stages rescued from the filter, re-seeded windows, searches
+    widened."""
     rescued = {"length_s": 1920.0, "filter_rescue": {"kept": True}}
     tried = {"length_s": 960.0, "filter_rescue": {"kept": False}}
-    batch = {"seed": {"wall_s": 2.5}, "solve_s": 7.0, "panels": "on", "model_choice": {"chosen": "flexible"},
+    batch = {"seed": {"wall_s": 2.5, "widenings": 1}, "solve_s": 7.0, "panels": "on", "model_choice": {"chosen": "flexible"},
              "attempts": [{"stages": [{"length_s": 240.0}, tried]}, {"stages": [{"length_s": 240.0}, rescued]}]}
     assert sweep._solver_columns(batch) == {"seed_s": 2.5, "solve_s": 7.0, "attempts": 2, "rescued_stages": 1,
-                                            "reseeds": None, "model": "panels"}
+                                            "reseeds": None, "model": "panels", "seed_widenings": 1}
     assert sweep._solver_columns(dict(batch, model_choice={"chosen": "rigid"}))["model"] == "rigid"
     assert sweep._solver_columns(dict(batch, panels="off", model_choice=None))["model"] == "walk"
-    windows = {"seed": {"wall_s": 3.0}, "windows": [{}, {}],
+    windows = {"seed": {"wall_s": 3.0, "widenings": 0}, "windows": [{}, {}],
                "events": [{"kind": "re-seed"}, {"kind": "staged"}, {"kind": "re-seed"}]}
     assert sweep._solver_columns(windows) == {"seed_s": 3.0, "solve_s": None, "attempts": None,
-                                              "rescued_stages": 0, "reseeds": 2, "model": None}
+                                              "rescued_stages": 0, "reseeds": 2, "model": None,
+                                              "seed_widenings": 0}
     assert sweep._solver_columns({"iterations": 0}) == {}           # a filter: nothing to say
-    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-8:] == \
-        ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model", "chi2_robust", "weak_fraction"]
+    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-9:] == \
+        ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model", "chi2_robust", "weak_fraction",
+         "seed_widenings"]
