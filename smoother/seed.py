@@ -15,12 +15,12 @@ The published batch method (`de_batch`) is here too: DE over
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
 import threading
 import time
-import dataclasses
 from dataclasses import dataclass, field
 
 import casadi as ca

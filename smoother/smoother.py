@@ -674,8 +674,6 @@ def scale_guess(arc: Arc) -> float:
     return float(spread / field) if spread > 0 else 1.0
 
 
-
-
 #: Abandonment limit of the intermediate continuation stages: wrong basins measured at 20-25, right ones
 #: at 1-7 with the flare case's drifting bias and varying dipole (docs/design/smoother.md).
 STAGE_CHI2 = 10.0
