@@ -93,6 +93,13 @@ def _lagrange_weights(t_at: np.ndarray, t_nodes: np.ndarray) -> np.ndarray:
     return w
 
 
+#: Robust spread (1.4826 x median) of `clean_axis`'s prediction errors, in units of their noise sigma, above which
+#: the signal's own curvature is taken to dominate them: 1.02-1.19 on the shipped cases' axes, 2.6-2.9 at a
+#: 0.2-Hz cadence or an 8-deg/s tumble (11-12 % of the readings dropped as outliers against the noise), 8-17 at
+#: 12.4 deg/s (33-58 %).
+CURVATURE_SPREAD = 1.5
+
+
 def clean_axis(t_s: np.ndarray, y: np.ndarray, sigma: float, threshold: float = 6.0,
                passes: int = 4) -> np.ndarray:
     """Keep-mask (M,) of one axis' readings: drop isolated outliers by leave-one-out prediction.
@@ -102,7 +109,9 @@ def clean_axis(t_s: np.ndarray, y: np.ndarray, sigma: float, threshold: float = 
     the actual times; a reading off by more than ``threshold`` times the
     prediction's noise sigma (``σ sqrt(1 + Σ w²)``, w the interpolation
     weights: 1.39 σ for uniform spacing) and the worst of its ±2
-    neighbourhood is dropped, and the test repeated on the rest.
+    neighbourhood is dropped, and the test repeated on the rest.  Where the predictions' robust spread is
+    beyond `CURVATURE_SPREAD` sigmas the cubic does not follow the signal (a fast tumble, a sparse cadence),
+    and the threshold is in units of that spread instead.
     """
     keep = np.ones(len(y), dtype=bool)
     for _ in range(passes):
@@ -122,6 +131,11 @@ def clean_axis(t_s: np.ndarray, y: np.ndarray, sigma: float, threshold: float = 
             w[r, 3] = 0.0
         pred = np.sum(w * v[nb], axis=1)
         ratio = np.abs(v - pred) / (sigma * np.sqrt(1.0 + np.sum(w * w, axis=1)))
+        spread = 1.4826 * np.median(ratio)
+        if spread > CURVATURE_SPREAD:
+            # the cubic does not follow the signal itself (a fast tumble, a sparse cadence): judge each
+            # reading against the predictions' own robust spread, not against the noise alone
+            ratio = ratio / spread
         local_max = ratio >= np.max(np.lib.stride_tricks.sliding_window_view(
             np.pad(ratio, 2, constant_values=0.0), 5), axis=1)
         drop = (ratio > threshold) & local_max

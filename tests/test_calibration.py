@@ -37,6 +37,24 @@ def test_clean_axis_drops_an_isolated_spike_only():
     assert not keep[50] and keep.sum() == 199
 
 
+def test_a_fast_tumbles_curvature_is_not_taken_for_outliers_and_its_outliers_still_are():
+    """At 12.4 deg/s (6, -4, 9 a component) the cubic through the neighbours (3 s apart on an axis) misses the
+    readings by 8-17 noise sigmas: judged against the noise, 33-58 % of them went as outliers, 64 of 1800
+    instants were left for the vectors and k came out 0.3 % off.  Judged against the predictions' own spread
+    the clean arc loses almost nothing, k is recovered, and outliers well beyond the curvature's misses are still
+    dropped (200-sigma ones can pass there: the flare case's outliers, on a fast tumble, go to the Huber loss)."""
+    spec = CLEAN.replace(run={"duration_s": 1800.0}, initial={"omega_deg_s": [6.0, -4.0, 9.0]})
+    arc = arc_from_simulation(simulate(spec))
+    kept = [clean_axis(arc.t_s[arc.axis == a], arc.y[arc.axis == a], 1.0) for a in range(3)]
+    assert all(k.mean() > 0.97 for k in kept), [k.mean() for k in kept]
+    cal = calibrate_scale(arc)
+    assert abs(cal.k - K_TRUE) < 3.0 * cal.sigma_k + 1e-5 and cal.sigma_k < 1e-3 * K_TRUE, (cal.k, cal.sigma_k)
+    t, y = arc.t_s[arc.axis == 0], np.array(arc.y[arc.axis == 0], dtype=float)
+    y[[100, 300]] += 1000.0                 # the threshold is now 6 x the spread: ~50-100 noise sigmas here
+    keep = clean_axis(t, y, 1.0)
+    assert not keep[100] and not keep[300] and keep.mean() > 0.97
+
+
 def test_body_field_is_the_true_body_field_on_a_model_consistent_arc():
     sim = simulate(CLEAN.replace(run={"duration_s": 600.0}))
     arc = arc_from_simulation(sim)
