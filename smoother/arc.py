@@ -8,6 +8,7 @@ across gaps).  Conventions: see `smoother.attitude`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -61,30 +62,45 @@ class Arc:
                        b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep])
 
 
+#: Orders of the differences `noise_sigma_from_data` takes, the smallest estimate kept.
+NOISE_DIFFERENCE_ORDERS = (4, 6, 8)
+
+
 def noise_sigma_from_data(arc: Arc) -> float:
     """Estimate the reading noise (sensor units) from the data's own high-frequency part.
 
-    Per axis, the fourth difference of consecutive same-axis readings removes a
-    smooth signal (its residual grows as (ω Δt)^4, below 0.1 count for rates
-    under ~3 deg/s at 3-s spacing) and multiplies white noise variance by 70.
-    A median-absolute-deviation estimate keeps outliers and gaps from inflating it.
+    Per axis, the n-th difference of consecutive same-axis readings removes a
+    smooth signal (its residual grows as (ω Δt)^n) and multiplies white noise
+    variance by C(2n, n).  A median-absolute-deviation estimate keeps outliers and
+    gaps from inflating it.  The fourth difference serves rates below ~3 deg/s at
+    3-s spacing; a faster tumble or a sparser cadence leaks the signal into it
+    (8 deg/s: 2.5 counts for a noise of 1.04, the sixth difference 1.09; 12.4
+    deg/s: 12.5, the eighth 1.20), so orders 4, 6 and 8 are taken and the smallest
+    estimate kept: each is the noise plus the signal's leak (the shipped cases'
+    1.06-1.13 / 1.00-1.09 / 1.01-1.07 against 1.04).
     """
-    sig = []
-    for a in range(3):
-        sel = arc.axis == a
-        t, y = arc.t_s[sel], arc.y[sel]
-        if len(y) < 10:
-            continue
-        d4 = np.diff(y, 4)
-        # drop differences spanning gaps (non-uniform spacing breaks the cancellation)
-        dt = np.diff(t)
-        med = np.median(dt)
-        ok = np.all(np.abs(np.lib.stride_tricks.sliding_window_view(dt, 4) - med) < 0.5 * med + 1e-9, axis=1)
-        d4 = d4[ok]
-        if len(d4) < 5:
-            continue
-        sig.append(1.4826 * np.median(np.abs(d4)) / np.sqrt(70.0))
-    if not sig:
+    best = None
+    for order in NOISE_DIFFERENCE_ORDERS:
+        sig = []
+        for a in range(3):
+            sel = arc.axis == a
+            t, y = arc.t_s[sel], arc.y[sel]
+            if len(y) < order + 6:
+                continue
+            d = np.diff(y, order)
+            # drop differences spanning gaps (non-uniform spacing breaks the cancellation)
+            dt = np.diff(t)
+            med = np.median(dt)
+            ok = np.all(np.abs(np.lib.stride_tricks.sliding_window_view(dt, order) - med) < 0.5 * med + 1e-9,
+                        axis=1)
+            d = d[ok]
+            if len(d) < 5:
+                continue
+            sig.append(1.4826 * np.median(np.abs(d)) / np.sqrt(math.comb(2 * order, order)))
+        if sig:
+            est = float(np.sqrt(np.mean(np.square(sig))))
+            best = est if best is None else min(best, est)
+    if best is None:
         return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
     # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
-    return float(max(np.sqrt(np.mean(np.square(sig))), 0.05))
+    return float(max(best, 0.05))

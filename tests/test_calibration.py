@@ -55,6 +55,18 @@ def test_a_fast_tumbles_curvature_is_not_taken_for_outliers_and_its_outliers_sti
     assert not keep[100] and not keep[300] and keep.mean() > 0.97
 
 
+def test_the_noise_estimated_from_the_data_is_the_noise_on_a_slow_arc_and_on_a_fast_tumble():
+    """White noise of 1 count: the fourth differences give it on a slow arc; at 12.4 deg/s (6, -4, 9) the signal
+    leaks into them (12.5 counts on the flare-like arc) and the eighth give it instead (the smallest kept)."""
+    from smoother.arc import noise_sigma_from_data
+
+    slow = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 1800.0})))
+    fast = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 1800.0},
+                                                      initial={"omega_deg_s": [6.0, -4.0, 9.0]})))
+    assert 0.92 < noise_sigma_from_data(slow) < 1.08
+    assert 0.85 < noise_sigma_from_data(fast) < 1.25
+
+
 def test_body_field_is_the_true_body_field_on_a_model_consistent_arc():
     sim = simulate(CLEAN.replace(run={"duration_s": 600.0}))
     arc = arc_from_simulation(sim)
