@@ -902,7 +902,7 @@ def reading_sigma(arc: Arc) -> tuple[float, str]:
 
     if arc.sigma is not None:
         return float(arc.sigma), "case"
-    return noise_sigma_from_data(arc), "estimated from the data's fourth differences"
+    return noise_sigma_from_data(arc), "estimated from the data's 4th-8th differences"
 
 
 def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", correlation_s: float = 0.0) -> Estimate:
