@@ -299,7 +299,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma)
     events.extend(sd.notes)
     seed_settings = dataclasses.replace(seed_settings, max_rate_deg_s=sd.max_rate_deg_s)   # as wide as it searched
-    seed_wall, seed_evals, seed_widenings = sd.wall_s, sd.evaluations, sd.widenings
+    searches = [sd]              # every DE search of the arc, for the stats
     chooser = PanelsChoice(arc, inertia, sd, events)
     failed = FailedFits()
     best = None
@@ -328,9 +328,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             sd = seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma)
             events.extend(sd.notes)
             seed_settings = dataclasses.replace(seed_settings, max_rate_deg_s=sd.max_rate_deg_s)
-            seed_wall += sd.wall_s
-            seed_evals += sd.evaluations
-            seed_widenings += sd.widenings
+            searches.append(sd)
             tried = 0
             cand = sd
         k0 = cand.k
@@ -455,8 +453,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     stats = {
         "dipole_model": dipole, "chi2_per_reading": sol.chi2, "chi2_robust": chi2r,
         "n_readings": int(np.sum(sol.layout.reading >= 0)),
-        "seed": {"wall_s": seed_wall, "evaluations": seed_evals, "rms": sd.rms, "covered_s": sd.covered_s,
-                 "widenings": seed_widenings, "max_rate_deg_s": sd.max_rate_deg_s,
+        "seed": {"wall_s": sum(r.wall_s for r in searches), "evaluations": sum(r.evaluations for r in searches),
+                 "rms": sd.rms, "covered_s": sd.covered_s, "widenings": sum(r.widenings for r in searches),
+                 "max_rate_deg_s": sd.max_rate_deg_s,
                  "compiled_step": seedmod.step_compiled(inertia),
                  "cost_history": sd.history},
         "attempts": attempts, "events": events, "iterations": sol.iterations,
