@@ -79,28 +79,24 @@ def noise_sigma_from_data(arc: Arc) -> float:
     estimate kept: each is the noise plus the signal's leak (the shipped cases'
     1.06-1.13 / 1.00-1.09 / 1.01-1.07 against 1.04).
     """
-    best = None
-    for order in NOISE_DIFFERENCE_ORDERS:
-        sig = []
-        for a in range(3):
-            sel = arc.axis == a
-            t, y = arc.t_s[sel], arc.y[sel]
+    sig = {order: [] for order in NOISE_DIFFERENCE_ORDERS}       # order -> per-axis estimates
+    for a in range(3):
+        sel = arc.axis == a
+        t, y = arc.t_s[sel], arc.y[sel]
+        if len(y) < min(NOISE_DIFFERENCE_ORDERS) + 6:
+            continue
+        # differences spanning gaps are dropped (non-uniform spacing breaks the cancellation)
+        dt = np.diff(t)
+        med = np.median(dt)
+        regular = np.abs(dt - med) < 0.5 * med + 1e-9
+        for order in NOISE_DIFFERENCE_ORDERS:
             if len(y) < order + 6:
                 continue
-            d = np.diff(y, order)
-            # drop differences spanning gaps (non-uniform spacing breaks the cancellation)
-            dt = np.diff(t)
-            med = np.median(dt)
-            ok = np.all(np.abs(np.lib.stride_tricks.sliding_window_view(dt, order) - med) < 0.5 * med + 1e-9,
-                        axis=1)
-            d = d[ok]
-            if len(d) < 5:
-                continue
-            sig.append(1.4826 * np.median(np.abs(d)) / np.sqrt(math.comb(2 * order, order)))
-        if sig:
-            est = float(np.sqrt(np.mean(np.square(sig))))
-            best = est if best is None else min(best, est)
-    if best is None:
+            d = np.diff(y, order)[np.all(np.lib.stride_tricks.sliding_window_view(regular, order), axis=1)]
+            if len(d) >= 5:
+                sig[order].append(1.4826 * np.median(np.abs(d)) / np.sqrt(math.comb(2 * order, order)))
+    estimates = [float(np.sqrt(np.mean(np.square(s)))) for s in sig.values() if s]
+    if not estimates:
         return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
     # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
-    return float(max(best, 0.05))
+    return float(max(min(estimates), 0.05))
