@@ -27,6 +27,7 @@ class Arc:
     - ``r_gcrf_km`` (N, 3) position at the readings
     - ``env_at(t_s) -> (b_gcrf_nT (M,3), r_gcrf_km (M,3))`` the same at any times of the span
     - ``sigma`` 1-sigma reading noise (sensor units) if the case gives it, else None
+    - ``sigma_warning`` why ``sigma`` is not the case's, when the readings contradicted it (`checked_sigma`)
     """
 
     epoch0: np.datetime64
@@ -37,6 +38,7 @@ class Arc:
     r_gcrf_km: np.ndarray
     env_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = field(repr=False, compare=False)
     sigma: float | None = None
+    sigma_warning: str | None = field(default=None, compare=False)
 
     @property
     def n(self) -> int:
@@ -64,20 +66,42 @@ class Arc:
 
 #: Orders of the differences `noise_sigma_from_data` takes, the smallest estimate kept.
 NOISE_DIFFERENCE_ORDERS = (4, 6, 8)
+#: A difference spans no step between same-axis readings longer than this many times their median spacing
+#: (a gap: the polynomial the difference cancels no longer holds the signal across it).
+NOISE_GAP_FACTOR = 1.5
 
 
-def noise_sigma_from_data(arc: Arc) -> float:
-    """Estimate the reading noise (sensor units) from the data's own high-frequency part.
+def _divided_differences(t: np.ndarray, y: np.ndarray, order: int) -> np.ndarray:
+    """Every run of ``order + 1`` consecutive readings' divided difference, scaled to unit noise gain.
 
-    Per axis, the n-th difference of consecutive same-axis readings removes a
-    smooth signal (its residual grows as (ω Δt)^n) and multiplies white noise
-    variance by C(2n, n).  A median-absolute-deviation estimate keeps outliers and
-    gaps from inflating it.  The fourth difference serves rates below ~3 deg/s at
-    3-s spacing; a faster tumble or a sparser cadence leaks the signal into it
-    (8 deg/s: 2.5 counts for a noise of 1.04, the sixth difference 1.09; 12.4
-    deg/s: 12.5, the eighth 1.20), so orders 4, 6 and 8 are taken and the smallest
-    estimate kept: each is the noise plus the signal's leak (the shipped cases'
-    1.06-1.13 / 1.00-1.09 / 1.01-1.07 against 1.04).
+    The divided difference is the combination of the readings that cancels
+    every polynomial of degree below ``order`` at their own times, whatever
+    their spacing: weights 1 / prod_k (t_j - t_k); divided by the weights'
+    norm, white noise of variance s² gives variance s².  At even spacing it
+    is the ``order``-th difference over sqrt(C(2 order, order)), the same
+    number; at uneven spacing (readings of a randomly chosen axis) plain
+    differences do not cancel the signal and leaked it as noise (a 1.04-count
+    noise read 5.0 counts).
+    """
+    T = np.lib.stride_tricks.sliding_window_view(t, order + 1)
+    Y = np.lib.stride_tricks.sliding_window_view(y, order + 1)
+    D = T[:, :, None] - T[:, None, :]
+    D[:, np.arange(order + 1), np.arange(order + 1)] = 1.0
+    w = 1.0 / np.prod(D, axis=2)
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    return np.sum(w * Y, axis=1)
+
+
+def noise_estimates(arc: Arc) -> dict[int, float]:
+    """The reading noise (sensor units) estimated from each order of `NOISE_DIFFERENCE_ORDERS`.
+
+    Per axis, the readings' divided differences (`_divided_differences`)
+    cancel the smooth signal up to a leak that grows as (ω Δt)^order and keep
+    white noise at its variance; differences across a gap (a step longer than
+    `NOISE_GAP_FACTOR` times the axis' median spacing) are left out, and a
+    median-absolute-deviation estimate keeps outliers from inflating it.  The
+    axes' estimates are pooled (root mean square).  An order with fewer than
+    5 differences on every axis is absent.
     """
     sig = {order: [] for order in NOISE_DIFFERENCE_ORDERS}       # order -> per-axis estimates
     for a in range(3):
@@ -85,18 +109,66 @@ def noise_sigma_from_data(arc: Arc) -> float:
         t, y = arc.t_s[sel], arc.y[sel]
         if len(y) < min(NOISE_DIFFERENCE_ORDERS) + 6:
             continue
-        # differences spanning gaps are dropped (non-uniform spacing breaks the cancellation)
         dt = np.diff(t)
-        med = np.median(dt)
-        regular = np.abs(dt - med) < 0.5 * med + 1e-9
+        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
         for order in NOISE_DIFFERENCE_ORDERS:
             if len(y) < order + 6:
                 continue
-            d = np.diff(y, order)[np.all(np.lib.stride_tricks.sliding_window_view(regular, order), axis=1)]
+            d = _divided_differences(t, y, order)[
+                np.all(np.lib.stride_tricks.sliding_window_view(short, order), axis=1)]
             if len(d) >= 5:
-                sig[order].append(1.4826 * np.median(np.abs(d)) / np.sqrt(math.comb(2 * order, order)))
-    estimates = [float(np.sqrt(np.mean(np.square(s)))) for s in sig.values() if s]
+                sig[order].append(1.4826 * np.median(np.abs(d)))
+    return {order: float(np.sqrt(np.mean(np.square(s)))) for order, s in sig.items() if s}
+
+
+def noise_sigma_from_data(arc: Arc) -> float:
+    """Estimate the reading noise (sensor units) from the data's own high-frequency part.
+
+    The smallest of `noise_estimates`: each order's estimate is the noise plus
+    the signal's leak, which the fourth order keeps small below ~3 deg/s at
+    3-s spacing; a faster tumble or a sparser cadence leaks into it (8 deg/s:
+    2.5 counts for a noise of 1.04, the sixth order 1.09; 12.4 deg/s: 12.5,
+    the eighth 1.20; the shipped cases 1.06-1.13 / 1.00-1.09 / 1.01-1.07
+    against 1.04).
+    """
+    estimates = noise_estimates(arc)
     if not estimates:
         return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
     # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
-    return float(max(min(estimates), 0.05))
+    return float(max(min(estimates.values()), 0.05))
+
+
+#: A case's sigma is contradicted by its readings when their scatter, estimated from every order of
+#: differences alike (`noise_estimates`), is more than this many times it.  The estimates' own spread about
+#: a true sigma: 0.96-1.08x on the shipped cases and the probes of docs/design/ekf.md (1.15x at 12.4 deg/s).
+SIGMA_CONTRADICTED = 1.3
+#: The orders' estimates agree within this ratio (largest to smallest) when the differences hold noise
+#: only; a signal's leak makes the low orders' larger (8 deg/s: 2.5 against 1.09, 19.7 deg/s: 90 against 11).
+NOISE_ORDERS_AGREE = 1.25
+
+
+def checked_sigma(arc: Arc) -> Arc:
+    """The arc with the case's sigma, or with the readings' own where they contradict it.
+
+    A case's sigma below its readings' scatter makes every fit of them look
+    wrong: the smoother's acceptance test rejected the right answer after
+    re-seeding for 6 min, on an arc whose readings were stamped with 50 ms of
+    timing jitter (their scatter 1.51 counts for a stated 1.04).  Where the
+    scatter is beyond `SIGMA_CONTRADICTED` times the case's sigma and every
+    order's estimate says the same (`NOISE_ORDERS_AGREE`: noise, not a fast
+    signal's leak), the readings' estimate is used, and ``sigma_warning``
+    says so.  A case's sigma above the scatter is kept (it may allow for
+    errors that differences do not see).
+    """
+    if arc.sigma is None:
+        return arc
+    est = noise_estimates(arc)
+    if len(est) < len(NOISE_DIFFERENCE_ORDERS):
+        return arc
+    low, high = min(est.values()), max(est.values())
+    if low <= SIGMA_CONTRADICTED * arc.sigma or high > NOISE_ORDERS_AGREE * low:
+        return arc
+    return replace(arc, sigma=low, sigma_warning=(
+        f"the readings scatter {low / arc.sigma:.2f}x the case's sigma ({low:.3g} against {arc.sigma:.3g} sensor "
+        f"units, by their 4th to 8th differences alike): the arc is weighted by {low:.3g} instead (timing "
+        f"jitter, or a noisier sensor than stated?)"))

@@ -85,14 +85,22 @@ def cmd_check(args) -> int:
         lo = "-" if case.arc_start is None else format_utc(case.arc_start)
         hi = "-" if case.arc_stop is None else format_utc(case.arc_stop)
         out.insert(3, f"arc        {lo} .. {hi}  (from the case file)")
+    arc_mod = _lazy("smoother", "arc")
+    readings = arc_mod.Arc(epoch0=tel.epoch0, t_s=tel.t_s, axis=tel.axis, y=tel.value, b_gcrf_nT=env.b_gcrf_nT,
+                           r_gcrf_km=env.r_gcrf_km, env_at=None, sigma=case.sigma)
+    scatter, checked = arc_mod.noise_sigma_from_data(readings), arc_mod.checked_sigma(readings)
     if case.sigma is not None:
-        out.append(f"sigma      {case.sigma:g} sensor units (given)")
+        out.append(f"sigma      {case.sigma:g} sensor units (given); the readings' scatter {scatter:.3g}")
+    else:
+        out.append(f"sigma      {scatter:.3g} sensor units (estimated from the readings' scatter)")
     if counts is not None:
         out.append(f"counts     {case.counts_path}  ({len(counts.t_utc)} bins, "
                    f"{format_utc(counts.t_utc[0])} .. {format_utc(counts.t_utc[-1])})")
     print("\n".join(out))
     if warning:
         print(f"smoother: warning: {warning}", file=sys.stderr)
+    if checked.sigma_warning:
+        print(f"smoother: warning: {case.path}: {checked.sigma_warning}", file=sys.stderr)
     return 0
 
 

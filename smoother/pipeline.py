@@ -26,11 +26,13 @@ ENV_MARGIN_S = 120.0
 
 
 def build_arc(case, telemetry=None) -> Arc:
-    """The arc of a case: its telemetry with the model field and position at each reading."""
+    """The arc of a case: its telemetry with the model field and position at each reading, and its sigma
+    checked against the readings' scatter (`arc.checked_sigma`)."""
+    from .arc import checked_sigma
     from .calibration import MIN_AXIS_READINGS
 
     tel = telemetry if telemetry is not None else case.load_telemetry(min_per_axis=MIN_AXIS_READINGS)
-    return arc_from(case.tle, tel.epoch0, tel.t_s, tel.axis, tel.value, case.sigma)
+    return checked_sigma(arc_from(case.tle, tel.epoch0, tel.t_s, tel.axis, tel.value, case.sigma))
 
 
 def arc_from(tle, epoch0, t_s, axis, value, sigma) -> Arc:
@@ -105,6 +107,8 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
 
     with blas_limited():
         est = _estimate(case, arc, method, progress, checkpoint_dir, resume)
+    if arc.sigma_warning:
+        est.stats.setdefault("warnings", []).insert(0, arc.sigma_warning)
     if len(est.t_s):
         obs = assess(est, arc)
         est.stats["observability"] = obs

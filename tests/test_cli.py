@@ -224,7 +224,37 @@ def test_methods_run_with_the_blas_libraries_on_one_thread(monkeypatch):
 
     monkeypatch.setattr(pipeline, "_estimate", fake_estimate)
     before = blas_threads()
-    pipeline.estimate(None, None, "smoother")
+    pipeline.estimate(None, types.SimpleNamespace(sigma_warning=None), "smoother")
     assert seen["during"], "numpy's BLAS was not found by threadpoolctl"
     assert all(n == pipeline.BLAS_THREADS for n in seen["during"])
     assert blas_threads() == before                  # restored afterwards
+
+
+def test_check_and_run_say_when_the_readings_contradict_the_stated_sigma(tmp_path, capsys):
+    """A 15-min arc stamped with 100 ms of timing jitter (its readings scatter 1.6 counts, the case says 1): the
+    smoother rejected the right answer after 13 min of re-seeding (robust chi2/n 3.02); weighted by the
+    readings' scatter, it is accepted, within 0.4 deg of the truth, in seconds, and says why."""
+    import json
+
+    import numpy as np
+
+    from smoother.evaluate import attitude_errors_deg
+    from smoother.simulator import simulate, write_case
+    from smoother.outputs import read_attitude_csv
+    from smoother.telemetry import read_truth
+    from test_ekf import CLEAN
+
+    write_case(simulate(CLEAN.replace(run={"duration_s": 900.0}, sensor={"jitter_s": 0.1})), tmp_path / "case")
+    case = tmp_path / "case" / "case.toml"
+    assert cli.main(["check", str(case)]) == 0
+    out, err = capsys.readouterr()
+    assert "sigma      1 sensor units (given); the readings' scatter 1.6" in out
+    assert err.count("\n") == 1 and "the readings scatter 1.60x the case's sigma" in err
+    assert cli.main(["run", str(case), "--out", str(tmp_path / "out")]) == 0
+    assert "the readings scatter 1.60x the case's sigma" in capsys.readouterr().err
+    params = json.loads((tmp_path / "out" / "params.json").read_text())
+    assert any("jitter" in w for w in params["stats"]["warnings"]) and 1.5 < params["sigma_meas"] < 1.7
+    assert "the case's was below them" in params["stats"]["sigma_meas_source"]
+    est = read_attitude_csv(tmp_path / "out" / "attitude.csv")
+    truth = read_truth(tmp_path / "case" / "truth.csv", epoch0=est.epoch0)
+    assert np.sqrt(np.mean(attitude_errors_deg(est, truth) ** 2)) < 0.4

@@ -1,0 +1,87 @@
+"""Tests of smoother.arc: the readings' noise estimated from their own differences, and the case's sigma
+checked against it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from smoother.arc import _divided_differences, checked_sigma, noise_estimates, noise_sigma_from_data
+from smoother.simulator import simulate
+from test_ekf import CLEAN, arc_from_simulation
+
+
+def test_divided_differences_are_the_scaled_differences_at_even_spacing_and_cancel_polynomials_at_any():
+    rng = np.random.default_rng(4)
+    y = rng.standard_normal(40)
+    t = 3.0 * np.arange(40) + 7.0
+    for order in (4, 6, 8):
+        classic = np.diff(y, order) / math.sqrt(math.comb(2 * order, order))
+        assert np.allclose(np.abs(_divided_differences(t, y, order)), np.abs(classic), rtol=1e-9, atol=1e-12)
+    t = np.cumsum(rng.integers(1, 4, 60)).astype(float)           # spacings of 1, 2 and 3 s
+    poly = np.polyval(rng.standard_normal(6), (t - t.mean()) / 30.0) * 1e3
+    assert np.max(np.abs(_divided_differences(t, poly, 6))) < 1e-6          # degree 5 < order 6: cancelled
+    noise = rng.standard_normal((4000, 7))                                   # unit gain at any spacing
+    tt = np.sort(rng.uniform(0.0, 20.0, 7))
+    gain = np.std([_divided_differences(tt, row, 6)[0] for row in noise])
+    assert abs(gain - 1.0) < 0.05
+
+
+@pytest.fixture(scope="module")
+def all_axes_30min():
+    """A model-consistent 30-min arc (noise 1 count) read on all three axes each second."""
+    return simulate(CLEAN.replace(run={"duration_s": 1800.0}, sensor={"sampling": "all-axes"}))
+
+
+def test_the_noise_of_readings_of_a_randomly_chosen_axis(all_axes_30min):
+    """One reading a second, its axis drawn at random: the same axis is read 1, 2, 3, ... s apart.  Plain
+    differences over those uneven steps leaked the signal (5.0 counts for a noise of 1.04 on a flare-like arc);
+    divided differences cancel it."""
+    sim = all_axes_30min
+    rng = np.random.default_rng(5)
+    arc = arc_from_simulation(sim)
+    instant = np.round(arc.t_s).astype(int)
+    pick = rng.integers(0, 3, instant.max() + 1)
+    keep = arc.axis == pick[instant]
+    arc = arc.mask(keep)
+    assert 0.9 < noise_sigma_from_data(arc) < 1.12
+    assert checked_sigma(arc).sigma == arc.sigma
+
+
+def test_a_case_sigma_below_the_readings_scatter_is_replaced_and_said(all_axes_30min):
+    """Readings of 1-count noise stated as 0.6: every order of differences says 1, so the arc is weighted by the
+    readings' own estimate, with a warning; a stated sigma above the scatter, or within 1.3x below it, stays."""
+    arc = arc_from_simulation(all_axes_30min)
+    low = checked_sigma(replace(arc, sigma=0.6))
+    assert 0.92 < low.sigma < 1.08 and "scatter" in low.sigma_warning and "0.6" in low.sigma_warning
+    for stated in (0.85, 1.0, 3.0):
+        kept = checked_sigma(replace(arc, sigma=stated))
+        assert kept.sigma == stated and kept.sigma_warning is None
+    assert checked_sigma(replace(arc, sigma=None)).sigma is None
+
+
+def test_a_fast_tumbles_leak_is_not_taken_for_a_contradicted_sigma():
+    """At 19.7 deg/s (10, -8, 15) every order leaks the signal (the smallest estimate ~11 counts for a noise of
+    1), but the low orders far more than the high: not noise, so the case's sigma stays."""
+    sim = simulate(CLEAN.replace(run={"duration_s": 600.0}, initial={"omega_deg_s": [10.0, -8.0, 15.0]}))
+    arc = arc_from_simulation(sim)
+    est = noise_estimates(arc)
+    assert min(est.values()) > 1.3 * arc.sigma and max(est.values()) > 1.25 * min(est.values())
+    assert checked_sigma(arc).sigma == arc.sigma
+
+
+def test_timing_jitter_contradicts_the_stated_sigma_and_the_case_is_run_with_the_readings_own(tmp_path):
+    """Timing jitter adds white noise the stated sigma leaves out (50 ms at 1.5 deg/s on a flare-like arc: 1.51
+    counts of scatter for a stated 1.04; the smoother rejected the right answer there after re-seeding for 6 min,
+    robust chi2/n 2.04): `pipeline.build_arc` weights the arc by the readings' scatter instead and says so."""
+    from smoother.case import load_case
+    from smoother.pipeline import build_arc
+    from smoother.simulator import write_case
+
+    sim = simulate(CLEAN.replace(run={"duration_s": 900.0}, sensor={"jitter_s": 0.1}))
+    write_case(sim, tmp_path)
+    arc = build_arc(load_case(tmp_path / "case.toml"))
+    assert 1.3 < arc.sigma < 2.0 and "jitter" in arc.sigma_warning
