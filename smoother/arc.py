@@ -8,7 +8,6 @@ across gaps).  Conventions: see `smoother.attitude`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
