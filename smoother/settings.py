@@ -106,8 +106,9 @@ class SmootherSettings:
     stage_max_iter: int = _f(60, "IPOPT iteration limit of the intermediate continuation stages", minimum=1)
     chi2_accept: float = _f(2.0, "largest accepted robust chi-square per reading before re-seeding; with the "
                             "random walks the right basin fits to the noise (measured 0.9-1.05, the flare case's "
-                            "defects included) and wrong ones do not (3-25; one at 2.98 was 98 deg off); a case "
-                            "whose sigma is too small by 30 % or more needs it raised", minimum=0.0,
+                            "defects included) and wrong ones do not (3-25; one at 2.98 was 98 deg off); a case's "
+                            "sigma more than 1.3x below the readings' own scatter is replaced by it (arc.checked_sigma"
+                            "); one 10-30 % too small may need this raised", minimum=0.0,
                             exclusive_minimum=True)
     second_opinions: bool = _f(True, "when an accepted answer of an arc of 20 min or more is weakly determined "
                                "(over 10 % of its readings with a 1-sigma above 1 deg about their weakest axis) "
