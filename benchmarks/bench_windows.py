@@ -12,7 +12,8 @@ not seconds: the machine is shared).
 Figures per length: wall time, real-time factor (telemetry seconds per wall
 second), windows and re-seeds, attitude error against truth (RMS, p95, max,
 and RMS per hour of the day), the largest seam jump (deg and in units of the
-local 1-sigma), peak memory.  Targets (issue 5): 24 h in under 2 min on 2
+local 1-sigma), the seams' windows' difference against their covariances (a
+chi-square of 3 dof each when they are right, `windows._difference_chi2`), peak memory.  Targets (issue 5): 24 h in under 2 min on 2
 cores (> 700x real time), RMS <= 0.3 deg over the day, memory flat in arc
 length, time linear in arc length.
 """
@@ -64,6 +65,7 @@ def one(case_path: Path, hours: float, work: Path, resume: bool = False) -> dict
         row[key] = st.get(key)
     seams = st.get("seams") or []
     row["largest_seam_jump_over_sigma"] = max((s["jump_over_sigma"] for s in seams), default=None)
+    row["seam_difference_chi2"] = st.get("seam_difference_chi2")
     row["events"] = st.get("events", [])
     # a windowed run's events are records; an arc of one window goes the single-arc way, whose are sentences
     row["reseeds"] = sum((e.get("kind") == "re-seed") if isinstance(e, dict) else ("re-seeding" in e)
@@ -122,20 +124,22 @@ def main(argv=None) -> int:
         slope, icpt = np.polyfit([r["duration_s"] for r in ok], [r["wall_s"] for r in ok], 1)
         summary["linear_fit_wall_s"] = {"per_telemetry_hour": float(slope * 3600.0), "intercept_s": float(icpt)}
     print("\n| arc | readings | windows (accepted) | wall s | x real time | s per hour | att RMS deg | p95 | max "
-          "| largest seam deg (sigma) | peak MiB | status |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| largest seam deg (sigma) | seams' chi2 mean (max; > 7.8) | peak MiB | status |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     nan = float("nan")
     for r in rows:
         if "wall_s" not in r:
-            print(f"| {r['hours']:g} h | | | | | | | | | | | {r['status']} |")
+            print(f"| {r['hours']:g} h | | | | | | | | | | | | {r['status']} |")
             continue
         seam = r.get("largest_seam_jump_deg")
         seam_s = (f"{seam:.4f} ({r['largest_seam_jump_over_sigma']:.2f})" if seam is not None and
                   r.get("largest_seam_jump_over_sigma") is not None else "-")
+        c = r.get("seam_difference_chi2") or {}
+        chi_s = f"{c['mean']:.2f} ({c['max']:.2f}; {c['above_95']} of {c['n']})" if c.get("mean") is not None else "-"
         print(f"| {r['hours']:g} h | {r['readings']} | {r.get('n_windows')} ({r.get('n_windows_accepted')}) | "
               f"{r['wall_s']:.0f} | {r['real_time_factor']:.0f} | {r['wall_s_per_hour']:.1f} | "
               f"{r.get('att_rms_deg', nan):.3f} | {r.get('att_p95_deg', nan):.3f} | {r.get('att_max_deg', nan):.3f} | "
-              f"{seam_s} | {r['peak_rss_MiB']:.0f} | {r['status']} |")
+              f"{seam_s} | {chi_s} | {r['peak_rss_MiB']:.0f} | {r['status']} |")
     if summary:
         print("\n" + json.dumps(summary, indent=1))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -795,6 +795,9 @@ def _fig_windows(ctx: _Context) -> None:
                           label=f"{r.method}: windows' difference mid-overlap")
             ax_s.semilogy(ts, [max(x["sigma_before_deg"], x["sigma_after_deg"]) for x in seams], "_", color=col,
                           ms=10, mew=2, label="its 1σ (the larger side)")
+            if any(x.get("difference_sigma_deg") for x in seams):
+                ax_s.semilogy(ts, [max(x.get("difference_sigma_deg") or np.nan, 1e-5) for x in seams], "x",
+                              color=col, ms=5, label="the difference's 1σ (P_before − P_after)")
         ks = st.get("k_series") or []
         if ks:
             t = ctx.tx(np.array([x["t_s"] for x in ks]) + off)
@@ -825,6 +828,11 @@ def _fig_windows(ctx: _Context) -> None:
     ax_s.set_title("attitude jump where consecutive windows meet, against the 1-sigma there", fontsize=9)
     ax_k.set_ylabel("scale k")
     ax_k.set_title("scale factor k estimated by each window (±1σ)", fontsize=9)
+    # head room above the data for the legends (one row each, upper right)
+    lo, hi = ax_s.get_ylim()
+    ax_s.set_ylim(lo, hi * (hi / lo) ** 0.35)
+    lo, hi = ax_k.get_ylim()
+    ax_k.set_ylim(lo, hi + 0.35 * (hi - lo))
     for ax in (ax_c, ax_s, ax_k):
         ax.grid(alpha=0.3, which="both")
         handles, labels = ax.get_legend_handles_labels()
@@ -838,8 +846,10 @@ def _fig_windows(ctx: _Context) -> None:
           "Top: the fit of every window; middle: at each seam, how far the two windows' attitudes differ in "
           "the middle of their overlap (a dot: the jump a hard switch there would make) against the 1-sigma "
           "there (a bar); the stitched history passes smoothly from one to the other across the overlap, so "
-          "it has no jump; dots below their bars mean windows that agree within their uncertainty; bottom: "
-          "k per window. Vertical "
+          "it has no jump; dots below their bars mean windows that agree within their uncertainty; a cross: "
+          "the 1-sigma of the difference itself, sqrt(tr(P_before − P_after)) (the later window knows what "
+          "the earlier knew and more; params.json's seams hold the chi-square of each difference against it, "
+          "3 on average when the covariances are right); bottom: k per window. Vertical "
           f"lines mark the {n_ev} recorded events (re-seeds by the DE search, rejected windows, new segments "
           "after long gaps).")
 

@@ -515,7 +515,31 @@ def _seam(prev: WindowResult, cur: WindowResult, i: np.ndarray, j: np.ndarray) -
             "sigma_after_deg": float(sig_next[m]),
             "jump_over_sigma": float(d[m] / sig[m]) if sig[m] > 0 else float("inf"),
             "overlap_s": [float(prev.t_s[i][0]), float(prev.t_s[i][-1])], "max_jump_deg": float(np.max(d)),
-            "max_jump_over_sigma": float(d[worst] / sig[worst]) if sig[worst] > 0 else float("inf")}
+            "max_jump_over_sigma": float(d[worst] / sig[worst]) if sig[worst] > 0 else float("inf"),
+            "difference_chi2": _difference_chi2(att.error_rotvec(cur.q[j][m], prev.q[i][m]),
+                                                prev.cov_att[i][m], cur.cov_att[j][m]),
+            "difference_sigma_deg": float(np.degrees(np.sqrt(max(
+                np.trace(prev.cov_att[i][m]) - np.trace(cur.cov_att[j][m]), 0.0))))}
+
+
+def _difference_chi2(theta: np.ndarray, P_before: np.ndarray, P_after: np.ndarray) -> float | None:
+    """θᵀ (P_before − P_after)⁻¹ θ for the rotation θ (rad) from the earlier window's attitude to the later's.
+
+    The later window holds what the earlier knew (its arrival cost: the
+    earlier's readings before the overlap) and more, so, linearised and with
+    both covariances right, the two estimates differ by θ of covariance
+    P_before − P_after (Hausman 1978), and this is chi-square with 3 degrees
+    of freedom: mean 3, above 7.81 at one seam in twenty.  A measure of the
+    seam against the covariances that does not depend on how much the later
+    window improved on the earlier (the jump over the larger sigma does: at
+    P_after = P_before / 2, one seam in nine is beyond 1 sigma by chance).
+    None when the difference of the covariances is not positive definite.
+    """
+    D = np.asarray(P_before, float) - np.asarray(P_after, float)
+    lam = np.linalg.eigvalsh(0.5 * (D + D.T))
+    if lam.min() <= 1e-9 * max(lam.max(), 1e-300):
+        return None
+    return float(theta @ np.linalg.solve(D, theta))
 
 
 def _join_series(parts: list[tuple[ParameterSeries, float, float]]) -> ParameterSeries:
@@ -727,6 +751,7 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
         raise SmootherError("no window of the arc was accepted: " + "; ".join(e["detail"] for e in events[-3:]))
     t, q, om, cov, sw, res = (np.concatenate(x) for x in zip(*cores))
     worst = max(seams, key=lambda s: s["jump_over_sigma"]) if seams else None
+    chi2 = [s["difference_chi2"] for s in seams if s.get("difference_chi2") is not None]
     last_ok = k_rows[-1]
     stats = {
         "windows": records, "events": events, "seams": seams, "k_series": k_rows,
@@ -734,6 +759,10 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
         "n_segments": len({w.segment for w in windows}),
         "largest_seam_jump_deg": max((s["jump_deg"] for s in seams), default=0.0),
         "largest_seam_jump_over_sigma": worst["jump_over_sigma"] if worst else 0.0,
+        # the seams against the windows' covariances (`_difference_chi2`): chi-square of 3 dof each when right
+        "seam_difference_chi2": {"n": len(chi2), "mean": float(np.mean(chi2)) if chi2 else None,
+                                 "max": float(np.max(chi2)) if chi2 else None,
+                                 "above_95": int(np.sum(np.asarray(chi2) > 7.815))},
         "sigma_meas_source": sigma_source, "n_readings": int(len(t)),
         "chi2_robust": float(np.mean(np.minimum((res / sigma) ** 2, 25.0))),
         "iterations": int(sum(r["iterations"] for r in records)),

@@ -209,6 +209,8 @@ def test_windowed_run_is_accurate_continuous_and_covers_every_reading(windowed_r
     assert len(est.stats["seams"]) == 2
     for s in est.stats["seams"]:
         assert s["jump_over_sigma"] < 1.0 and s["max_jump_over_sigma"] < 1.0
+        assert s["difference_chi2"] is not None and 0.0 <= s["difference_chi2"] < 16.3      # chi2(3) 99.9 %
+    assert est.stats["seam_difference_chi2"]["n"] == 2
     # no jump in the stitched history: each step between readings is the rotation the rate makes (a hard
     # switch between the windows would add their difference at the seam)
     step = np.degrees(att.error_angle_rad(est.q[1:], est.q[:-1]))
@@ -421,3 +423,18 @@ def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_ke
     again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
     assert again.stats["resumed_windows"] == 2 and [lv for _, lv in seen] == [level] and len(steps) == 1
     np.testing.assert_array_equal(again.q, est.q)
+
+
+def test_the_seams_difference_chi_square_has_three_degrees_of_freedom_when_the_covariances_are_right():
+    """Nested estimates: the later knows what the earlier knew (a) and more, the earlier errs by a + b, the later
+    by a; their difference b has covariance P_before - P_after, and the statistic is chi-square(3)."""
+    rng = np.random.default_rng(7)
+    L = rng.standard_normal((3, 3))
+    P_after = 1e-6 * (L @ L.T + np.eye(3))
+    C = rng.standard_normal((3, 3))
+    extra = 1e-6 * (C @ C.T + 0.5 * np.eye(3))
+    P_before = P_after + extra
+    b = rng.multivariate_normal(np.zeros(3), extra, size=4000)
+    chi2 = np.array([wn._difference_chi2(x, P_before, P_after) for x in b])
+    assert abs(chi2.mean() - 3.0) < 0.2 and abs(np.mean(chi2 > 7.815) - 0.05) < 0.015
+    assert wn._difference_chi2(b[0], P_after, P_before) is None       # not a refinement: no statistic
