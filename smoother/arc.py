@@ -26,7 +26,8 @@ class Arc:
     - ``r_gcrf_km`` (N, 3) position at the readings
     - ``env_at(t_s) -> (b_gcrf_nT (M,3), r_gcrf_km (M,3))`` the same at any times of the span
     - ``sigma`` 1-sigma reading noise (sensor units) if the case gives it, else None
-    - ``sigma_warning`` why ``sigma`` is not the case's, when the readings contradicted it (`checked_sigma`)
+    - ``sigma_warning`` what the readings say against the case's sigma, when they contradict it (`checked_sigma`)
+    - ``sigma_stated`` the case's sigma when ``sigma`` is the readings' own instead (`checked_sigma`), else None
     """
 
     epoch0: np.datetime64
@@ -38,6 +39,7 @@ class Arc:
     env_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = field(repr=False, compare=False)
     sigma: float | None = None
     sigma_warning: str | None = field(default=None, compare=False)
+    sigma_stated: float | None = field(default=None, compare=False)
 
     @property
     def n(self) -> int:
@@ -144,6 +146,9 @@ SIGMA_CONTRADICTED = 1.3
 #: The orders' estimates agree within this ratio (largest to smallest) when the differences hold noise
 #: only; a signal's leak makes the low orders' larger (8 deg/s: 2.5 against 1.09, 19.7 deg/s: 90 against 11).
 NOISE_ORDERS_AGREE = 1.25
+#: A case's sigma more than this many times every order's estimate of the readings' scatter is warned about
+#: (kept: it may allow for errors at the readings' own time scale that the model leaves out).
+SIGMA_OVERSTATED = 2.0
 
 
 def checked_sigma(arc: Arc) -> Arc:
@@ -155,9 +160,12 @@ def checked_sigma(arc: Arc) -> Arc:
     timing jitter (their scatter 1.51 counts for a stated 1.04).  Where the
     scatter is beyond `SIGMA_CONTRADICTED` times the case's sigma and every
     order's estimate says the same (`NOISE_ORDERS_AGREE`: noise, not a fast
-    signal's leak), the readings' estimate is used, and ``sigma_warning``
-    says so.  A case's sigma above the scatter is kept (it may allow for
-    errors that differences do not see).
+    signal's leak), the readings' estimate is used, ``sigma_stated`` keeps
+    the case's and ``sigma_warning`` says so.  A case's sigma above the
+    scatter is kept (it may allow for errors the model leaves out), but
+    beyond `SIGMA_OVERSTATED` times every order's estimate (a leak only
+    raises them) it is warned about: the acceptance test then passes fits
+    the readings refute and the uncertainties are pessimistic.
     """
     if arc.sigma is None:
         return arc
@@ -165,9 +173,14 @@ def checked_sigma(arc: Arc) -> Arc:
     if len(est) < len(NOISE_DIFFERENCE_ORDERS):
         return arc
     low, high = min(est.values()), max(est.values())
+    if high * SIGMA_OVERSTATED < arc.sigma:
+        return replace(arc, sigma_warning=(
+            f"the case's sigma is {arc.sigma / high:.2g}x the readings' scatter ({arc.sigma:.3g} against at most "
+            f"{high:.3g} sensor units, by their 4th to 8th differences): kept, so the fit's chi-square test is "
+            f"lenient by that factor squared and the uncertainties pessimistic"))
     if low <= SIGMA_CONTRADICTED * arc.sigma or high > NOISE_ORDERS_AGREE * low:
         return arc
-    return replace(arc, sigma=low, sigma_warning=(
+    return replace(arc, sigma=low, sigma_stated=arc.sigma, sigma_warning=(
         f"the readings scatter {low / arc.sigma:.2f}x the case's sigma ({low:.3g} against {arc.sigma:.3g} sensor "
         f"units, by their 4th to 8th differences alike): the arc is weighted by {low:.3g} instead (timing "
         f"jitter, or a noisier sensor than stated?)"))

@@ -900,7 +900,7 @@ def reading_sigma(arc: Arc) -> tuple[float, str]:
     from .arc import noise_sigma_from_data
 
     if arc.sigma is not None:
-        if arc.sigma_warning:
+        if arc.sigma_stated is not None:
             return float(arc.sigma), "estimated from the data's 4th-8th differences (the case's was below them)"
         return float(arc.sigma), "case"
     return noise_sigma_from_data(arc), "estimated from the data's 4th-8th differences"

@@ -53,13 +53,20 @@ def test_the_noise_of_readings_of_a_randomly_chosen_axis(all_axes_30min):
 
 def test_a_case_sigma_below_the_readings_scatter_is_replaced_and_said(all_axes_30min):
     """Readings of 1-count noise stated as 0.6: every order of differences says 1, so the arc is weighted by the
-    readings' own estimate, with a warning; a stated sigma above the scatter, or within 1.3x below it, stays."""
+    readings' own estimate, with a warning; a stated sigma within 1.3x below the scatter or 2x above it stays
+    unremarked; one beyond 2x above it stays too, with a warning (lenient chi-square test, pessimistic sigma)."""
+    from smoother.smoother import reading_sigma
+
     arc = arc_from_simulation(all_axes_30min)
     low = checked_sigma(replace(arc, sigma=0.6))
     assert 0.92 < low.sigma < 1.08 and "scatter" in low.sigma_warning and "0.6" in low.sigma_warning
-    for stated in (0.85, 1.0, 3.0):
+    assert low.sigma_stated == 0.6 and "the case's was below" in reading_sigma(low)[1]
+    for stated in (0.85, 1.0, 1.9):
         kept = checked_sigma(replace(arc, sigma=stated))
-        assert kept.sigma == stated and kept.sigma_warning is None
+        assert kept.sigma == stated and kept.sigma_warning is None and kept.sigma_stated is None
+    high = checked_sigma(replace(arc, sigma=3.0))
+    assert high.sigma == 3.0 and high.sigma_stated is None and "pessimistic" in high.sigma_warning
+    assert reading_sigma(high) == (3.0, "case")
     assert checked_sigma(replace(arc, sigma=None)).sigma is None
 
 
