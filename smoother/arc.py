@@ -184,3 +184,37 @@ def checked_sigma(arc: Arc) -> Arc:
         f"the readings scatter {low / arc.sigma:.2f}x the case's sigma ({low:.3g} against {arc.sigma:.3g} sensor "
         f"units, by their 4th to 8th differences alike): the arc is weighted by {low:.3g} instead (timing "
         f"jitter, or a noisier sensor than stated?)"))
+
+
+#: Frequencies of the periodogram `spectral_rate_deg_s` scans, from ~0 to each axis' Nyquist frequency (at 3-s
+#: spacing steps of 0.03 deg/s), and the span of readings it reads, from the arc's start, s.
+SPECTRAL_FREQUENCIES = 2000
+SPECTRAL_SPAN_S = 3600.0
+
+
+def spectral_rate_deg_s(arc: Arc) -> float | None:
+    """The rotation rate the readings show, deg/s: the strongest frequency of any axis' readings.
+
+    A body field turning at ω reads, on an axis across the spin, a sinusoid
+    of frequency |ω| / 2π; each axis' Lomb-Scargle periodogram (any spacing,
+    up to the axis' Nyquist frequency, half its median sampling rate) peaks
+    there, and the largest of the three peaks is kept (an axis near the spin
+    axis reads the slow part).  The first `SPECTRAL_SPAN_S` of the arc only
+    (a day's periodogram took 33 s).  A diagnostic (`smoother check`, and the
+    message of a failed run), not an input of the estimators: the flare
+    case 1.38 (1.43-1.56 true), tumbles of 8.0, 12.4, 19.7 and 28.7 deg/s
+    8.16, 12.6, 21.5 and 29.7.  None with fewer than 20 readings on every axis.
+    """
+    from scipy.signal import lombscargle
+
+    peaks = []
+    for a in range(3):
+        sel = (arc.axis == a) & (arc.t_s <= arc.t_s[0] + SPECTRAL_SPAN_S)
+        t, y = arc.t_s[sel], np.asarray(arc.y[sel], float)
+        if len(t) < 20:
+            continue
+        nyquist = 0.5 / float(np.median(np.diff(t)))
+        f = np.linspace(nyquist / SPECTRAL_FREQUENCIES, nyquist, SPECTRAL_FREQUENCIES)
+        power = lombscargle(t - t[0], y - y.mean(), 2.0 * np.pi * f)
+        peaks.append(360.0 * float(f[np.argmax(power)]))
+    return max(peaks) if peaks else None

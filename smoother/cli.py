@@ -89,6 +89,11 @@ def cmd_check(args) -> int:
     readings = arc_mod.Arc(epoch0=tel.epoch0, t_s=tel.t_s, axis=tel.axis, y=tel.value, b_gcrf_nT=env.b_gcrf_nT,
                            r_gcrf_km=env.r_gcrf_km, env_at=None, sigma=case.sigma)
     scatter, checked = arc_mod.noise_sigma_from_data(readings), arc_mod.checked_sigma(readings)
+    spin = arc_mod.spectral_rate_deg_s(readings)
+    if spin is not None:
+        reach = _lazy("smoother.seed", "rate_reach_deg_s")(case.settings["seed"])
+        out.append(f"rotation   ~{spin:.3g} deg/s (the strongest frequency of the readings' first hour; the seed "
+                   f"searches up to {reach:g} deg/s a component)")
     if case.sigma is not None:
         out.append(f"sigma      {case.sigma:g} sensor units (given); the readings' scatter {scatter:.3g}")
     else:

@@ -58,20 +58,35 @@ def arc_from(tle, epoch0, t_s, axis, value, sigma) -> Arc:
                r_gcrf_km=r, env_at=env_at, sigma=sigma)
 
 
-def _progress_printer(stream=sys.stderr):
+def _beyond_reach(case, arc: Arc) -> str:
+    """What a failed run's message adds when the readings turn faster than the seed's search looks."""
+    from .arc import spectral_rate_deg_s
+    from .seed import rate_reach_deg_s
+
+    spin, reach = spectral_rate_deg_s(arc), rate_reach_deg_s(case.settings["seed"])
+    if spin is None or spin <= reach:
+        return ""
+    return (f"; the readings turn at ~{spin:.3g} deg/s, beyond the seed's search ({reach:g} deg/s a component: "
+            f"[seed] max_rate_deg_s)")
+
+
+def _progress_printer(stream=None):
+    """The progress lines' printer, to ``stream`` (default: ``sys.stderr`` as it is when a line is printed; bound
+    at import it was whatever stream stood there then: a test's captured stream, closed since)."""
     def show(*args):
+        out = stream if stream is not None else sys.stderr
         if len(args) == 3:
             stage, n, cost = args
             if stage == "de" and n % 10 == 0:
-                print(f"  seed: DE generation {n}, best cost {cost:.4g}", file=stream, flush=True)
+                print(f"  seed: DE generation {n}, best cost {cost:.4g}", file=out, flush=True)
             elif stage == "polish":
-                print(f"  seed: polished on the first {n} s, best cost {cost:.4g}", file=stream, flush=True)
+                print(f"  seed: polished on the first {n} s, best cost {cost:.4g}", file=out, flush=True)
         elif len(args) == 1 and isinstance(args[0], dict):
             s = args[0]
             robust = f" (robust {s['chi2_robust']:.3g}, the acceptance test's)" if "chi2_robust" in s else ""
             model = f", {s['model']} model" if s.get("model") else ""
             print(f"  smoother: {s['length_s']:.0f} s solved{model}, {s['status']}, {s['iterations']} iterations, "
-                  f"chi2/n {s['chi2']:.3g}{robust}", file=stream, flush=True)
+                  f"chi2/n {s['chi2']:.3g}{robust}", file=out, flush=True)
     return show
 
 
@@ -180,8 +195,8 @@ def run_case(case_path, method: str = "smoother", out_dir=None, resume: bool = F
     extra = {"case": case.name}
     write_params_json(out / "params.json", est, extra)
     if not est.success:
-        raise SolverError(f"{case.path}: {method} did not produce a trusted result: {est.status} "
-                          f"(details in {out / 'params.json'})", status=est.status)
+        raise SolverError(f"{case.path}: {method} did not produce a trusted result: {est.status}"
+                          f"{_beyond_reach(case, arc)} (details in {out / 'params.json'})", status=est.status)
     write_attitude_csv(out / "attitude.csv", est)
     write_aem(out / "attitude.aem", est, object_name=case.name, object_id=aem_object_id(case.tle_line1))
     if case.detector_axis_body is not None:

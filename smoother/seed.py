@@ -298,6 +298,11 @@ SEED_RMS_HOPELESS = 4.0
 RATE_WIDENINGS = 2
 
 
+def rate_reach_deg_s(settings: SeedSettings) -> float:
+    """The largest rate component `search` looks at, its bounds widened as far as they go, deg/s."""
+    return float(settings.max_rate_deg_s) * 2.0 ** RATE_WIDENINGS
+
+
 def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
            sigma: float | None = None) -> SeedResult:
     """`search_once`; where even its best does not fit the sub-arc, again with the rate bounds doubled.

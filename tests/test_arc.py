@@ -92,3 +92,28 @@ def test_timing_jitter_contradicts_the_stated_sigma_and_the_case_is_run_with_the
     write_case(sim, tmp_path)
     arc = build_arc(load_case(tmp_path / "case.toml"))
     assert 1.3 < arc.sigma < 2.0 and "jitter" in arc.sigma_warning
+
+
+@pytest.mark.parametrize("omega, rate", [([0.3, 0.2, 1.5], 1.54), ([6.0, -4.0, 9.0], 12.4),
+                                         ([14.0, -12.0, 22.0], 28.7)])
+def test_the_rotation_rate_the_readings_show(omega, rate):
+    """The strongest frequency of an axis' readings, as a rate, within 12 % of the truth's |ω|, up to 28.7 deg/s
+    (the axis read every 3 s: its Nyquist rate 60 deg/s)."""
+    from smoother.arc import spectral_rate_deg_s
+
+    arc = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 900.0}, initial={"omega_deg_s": omega})))
+    assert abs(spectral_rate_deg_s(arc) / rate - 1.0) < 0.12
+
+
+def test_a_failed_run_says_when_the_readings_turn_beyond_the_seeds_search():
+    from types import SimpleNamespace
+
+    from smoother.pipeline import _beyond_reach
+    from smoother.settings import SeedSettings
+
+    case = SimpleNamespace(settings={"seed": SeedSettings()})
+    fast = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 600.0},
+                                                      initial={"omega_deg_s": [14.0, -12.0, 22.0]})))
+    assert "beyond the seed's search (20 deg/s a component" in _beyond_reach(case, fast)
+    slow = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 600.0})))
+    assert _beyond_reach(case, slow) == ""

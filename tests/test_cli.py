@@ -249,6 +249,7 @@ def test_check_and_run_say_when_the_readings_contradict_the_stated_sigma(tmp_pat
     assert cli.main(["check", str(case)]) == 0
     out, err = capsys.readouterr()
     assert "sigma      1 sensor units (given); the readings' scatter 1.6" in out
+    assert abs(float(out.split("rotation   ~")[1].split()[0]) / 1.54 - 1.0) < 0.12      # |ω| 1.54 deg/s
     assert err.count("\n") == 1 and "the readings scatter 1.60x the case's sigma" in err
     assert cli.main(["run", str(case), "--out", str(tmp_path / "out")]) == 0
     assert "the readings scatter 1.60x the case's sigma" in capsys.readouterr().err
