@@ -66,8 +66,8 @@ def _beyond_reach(case, arc: Arc) -> str:
     spin, reach = spectral_rate_deg_s(arc), rate_reach_deg_s(case.settings["seed"])
     if spin is None or spin <= reach:
         return ""
-    return (f"; the readings turn at ~{spin:.3g} deg/s, beyond the seed's search ({reach:g} deg/s a component: "
-            f"[seed] max_rate_deg_s)")
+    return (f"; the readings turn at ~{spin:.3g} deg/s and the seed's search looks at up to {reach:g} deg/s a "
+            f"component ([seed] max_rate_deg_s, doubled twice where nothing fits)")
 
 
 def _progress_printer(stream=None):

@@ -114,6 +114,6 @@ def test_a_failed_run_says_when_the_readings_turn_beyond_the_seeds_search():
     case = SimpleNamespace(settings={"seed": SeedSettings()})
     fast = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 600.0},
                                                       initial={"omega_deg_s": [14.0, -12.0, 22.0]})))
-    assert "beyond the seed's search (20 deg/s a component" in _beyond_reach(case, fast)
+    assert "the seed's search looks at up to 20 deg/s a component" in _beyond_reach(case, fast)
     slow = arc_from_simulation(simulate(CLEAN.replace(run={"duration_s": 600.0})))
     assert _beyond_reach(case, slow) == ""
