@@ -659,7 +659,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     lifted = ca.vertcat(ca.vec(Kl), ca.vec(Cl), *([ca.vec(Ml)] if dipole_on else []),
                         *([ca.vec(Fl)] if nfe else []))
     wfull = ca.vertcat(wvec, lifted)
-    nz = 14 + 3 * nf + (3 if nfe else 0)        # the arrival cost's z0, `_z0_map`
+    slope0 = _carries_slope(nf, dipole_on, nm)
+    nz = 14 + 3 * nf + (3 if nfe else 0) + (3 if slope0 else 0)   # the arrival cost's z0, `_z0_map`
     # parameters
     P = {
         "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M),
@@ -672,7 +673,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
-        # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces),
+        # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces, the
+        # field error at t0, the dipole's first-interval rate: `z0_size`),
         # with the bias and dipole at t0 given by their knots' hat weights Wc0, Wm0
         "z0_mean": ca.MX.sym("z0_mean", nz), "z0_sqrt_info": ca.MX.sym("z0_sqrt_info", nz, nz),
         "Wc0": ca.MX.sym("Wc0", len(patterns["Wc0"][0])), "Wm0": ca.MX.sym("Wm0", len(patterns["Wm0"][0])),
@@ -748,7 +750,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     c0 = C_SCALE * ca.mtimes(C, Wmat["Wc0"])
     m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
     f0 = [FE_SCALE_NT * ca.mtimes(Fe, Wmat["Wf0"])] if nfe else []
-    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0)
+    s0 = [M_SCALE_AM2 * (Md[:, 1] - Md[:, 0]) * P["slope_m"][0]] if slope0 else []
+    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0, *s0)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     E_prior = ca.vertcat(*e_terms[1:])
@@ -923,8 +926,9 @@ class Prior:
     """Arrival cost of a window: a Gaussian prior on z0 = (q, ω at the first node, k, c(t0), m(t0)).
 
     ``mean`` (14,) physical units (rad/s, sensor units, A m²; order `Z0_NAMES`), followed by
-    the face dipoles (3F, A m²) with the panels model and the field error (3, nT GCRF) with
-    ``field_error_nT`` (`z0_size`); ``sqrt_info`` (n, n) a
+    the face dipoles (3F, A m²) with the panels model, the field error (3, nT GCRF) with
+    ``field_error_nT`` and the dipole's rate over the first knot interval (3, A m²/s) with the
+    panels model's knotted dipole (`z0_size`, `carries_slope`); ``sqrt_info`` (n, n) a
     square root R of the information (RᵀR = P⁻¹,
     rank-deficient where a direction carries no information, e.g. the
     quaternion's norm).  Zero information switches the prior off.
@@ -1047,7 +1051,11 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     # the field error's stationary prior at the first knot are then not applied again
     n_prior = len(prior.mean) if prior.active else 0
     carried = {"faces": bool(model.n_faces) and n_prior >= 14 + 3 * model.n_faces,
-               "field": bool(model.n_field) and n_prior == nz}
+               "field": bool(model.n_field) and n_prior >= 17 + 3 * model.n_faces,
+               "slope": carries_slope(model) and n_prior == nz}
+    if carried["slope"] and accel == 0.0 and len(prior_m):
+        # the first interval's walk increment is in the carried slope's information already
+        prior_m = np.concatenate([[OFF_SIGMA], prior_m[1:]])
     if prior.active:
         if len(prior.mean) not in (14, 14 + 3 * model.n_faces, nz):
             raise ValueError(f"an arrival cost of {len(prior.mean)} components for a model with {nz}")
@@ -1673,8 +1681,20 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
 
 
 def z0_size(model: Model) -> int:
-    """Components of the arrival-cost vector z0: `Z0_NAMES`, the faces' 3F, the field error's 3 if on."""
-    return 14 + 3 * model.n_faces + (3 if model.n_field else 0)
+    """Components of the arrival-cost vector z0: `Z0_NAMES`, the faces' 3F, the field error's 3 if on, the
+    dipole's slope's 3 if carried (`carries_slope`)."""
+    return 14 + 3 * model.n_faces + (3 if model.n_field else 0) + (3 if carries_slope(model) else 0)
+
+
+def carries_slope(model: Model) -> bool:
+    """Whether z0 holds the dipole's slope over the first knot interval: the panels model's dipole is a walk
+    plus an integrated walk, whose state at a time is the value *and* the rate; the arrival cost carried the
+    value only, and each window learnt the rate again from its own readings."""
+    return _carries_slope(model.n_faces, model.dipole != "none", len(model.dipole_knots_s))
+
+
+def _carries_slope(n_faces: int, dipole_on: bool, n_knots: int) -> bool:
+    return n_faces > 0 and dipole_on and n_knots > 2
 
 
 def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
@@ -1704,6 +1724,15 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
         wf = hat_weights(np.array([t_s]), model.field_knots_s)[0]
         for a in range(3):
             A[14 + 3 * model.n_faces + a, ix["F"].start + a + 3 * np.arange(len(wf))] = FE_SCALE_NT * wf
+    if carries_slope(model):
+        # the slope over the knot interval that starts at (or holds) t_s: (m_{j+1} - m_j) / h_j
+        tk = np.asarray(model.dipole_knots_s, float)
+        j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
+        h = float(tk[j + 1] - tk[j])
+        row = z0_size(model) - 3
+        for a in range(3):
+            A[row + a, ix["Md"].start + 3 * (j + 1) + a] = M_SCALE_AM2 / h
+            A[row + a, ix["Md"].start + 3 * j + a] = -M_SCALE_AM2 / h
     return A
 
 

@@ -60,7 +60,9 @@ from .errors import SmootherError
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings, WindowSettings
 
-CHECKPOINT_VERSION = 2
+#: In the checkpoints' key: 3 since the arrival cost carries the dipole's rate (`nlp.carries_slope`: a
+#: window's parameter vector holds a longer z0, so an older checkpoint cannot be rebuilt and is not resumed).
+CHECKPOINT_VERSION = 3
 
 
 @dataclass(frozen=True)

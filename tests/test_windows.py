@@ -75,14 +75,14 @@ def test_sqrt_information_is_a_pseudo_inverse_factor():
     np.testing.assert_allclose(cov @ (R.T @ R) @ x, x, rtol=1e-6, atol=1e-9 * np.linalg.norm(x))
 
 
-def _chain(arc, truth, inertia, settings, ws):
+def _chain(arc, truth, inertia, settings, ws, dipole="constant"):
     """Windows from a truth-initialised first window, each next one with the arrival cost; and the batch."""
     plan = wn.plan(arc.t_s, ws, INTERVAL_S)
     settings = nlp.with_step_for(settings, np.hstack([truth.q, truth.omega_body_rad_s]))
     results, prev = [], None
     for w in plan:
         sub = arc.slice(w.start_s, w.stop_s)
-        layout, model = wn._layout(sub, w, settings), wn._model(w, settings, "constant")
+        layout, model = wn._layout(sub, w, settings), wn._model(w, settings, dipole)
         if prev is None:
             sol = nlp.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
                             layout=layout)
@@ -94,7 +94,7 @@ def _chain(arc, truth, inertia, settings, ws):
         results.append(wn._result(w, sol, sub, 1.0, True, {}))
         prev = sol
     layout = nlp.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
-    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], dipole)
     batch = nlp.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
     return results, nlp.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
 
@@ -438,3 +438,21 @@ def test_the_seams_difference_chi_square_has_three_degrees_of_freedom_when_the_c
     chi2 = np.array([wn._difference_chi2(x, P_before, P_after) for x in b])
     assert abs(chi2.mean() - 3.0) < 0.2 and abs(np.mean(chi2 > 7.815) - 0.05) < 0.015
     assert wn._difference_chi2(b[0], P_after, P_before) is None       # not a refinement: no statistic
+
+
+def test_the_arrival_cost_carries_the_dipoles_rate_of_the_panels_models_integrated_walk(arc_20min):
+    """With the faces the dipole is a walk plus an integrated walk: its state at a time is its value and its
+    rate.  Carried without the rate, each window learnt it again from its own readings, and the chain's last
+    window missed the batch's dipole by up to 0.67 sigma and its attitude by 0.13 (the 24-h case's seams were
+    ~1.5x further apart than their covariances said); with it, 0.10 and 0.035 (measured)."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="linear", bias="constant", sigma_torque_Nm=0.0, panels="on")
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    results, eb, batch, _ = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws, dipole="linear")
+    assert nlp.carries_slope(batch.model) and len(batch.m_knots) > 2
+    last = results[-1]
+    idx = np.searchsorted(eb.t_s, last.t_s - 1e-6)
+    dm = np.abs(last.dipole.value - eb.dipole_Am2.value[idx]) / eb.dipole_Am2.sigma[idx]
+    da = np.degrees(att.error_angle_rad(last.q, eb.q[idx]))
+    sa = np.degrees(np.sqrt(np.trace(eb.cov_att_rad2[idx], axis1=1, axis2=2)))
+    assert dm.max() < 0.25 and np.max(da / sa) < 0.07, (dm.max(), np.max(da / sa))
