@@ -1725,7 +1725,9 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
         for a in range(3):
             A[14 + 3 * model.n_faces + a, ix["F"].start + a + 3 * np.arange(len(wf))] = FE_SCALE_NT * wf
     if carries_slope(model):
-        # the slope over the knot interval that starts at (or holds) t_s: (m_{j+1} - m_j) / h_j
+        # the slope over the knot interval that starts at (or holds) t_s: (m_{j+1} - m_j) / h_j; the next window's
+        # first interval starts at t_s when the windows' step is a multiple of the knot spacing (4800 and 60 s
+        # by default), else the two rates are of intervals offset by less than a spacing
         tk = np.asarray(model.dipole_knots_s, float)
         j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
         h = float(tk[j + 1] - tk[j])
