@@ -520,8 +520,7 @@ def _seam(prev: WindowResult, cur: WindowResult, i: np.ndarray, j: np.ndarray) -
             "max_jump_over_sigma": float(d[worst] / sig[worst]) if sig[worst] > 0 else float("inf"),
             "difference_chi2": _difference_chi2(att.error_rotvec(cur.q[j][m], prev.q[i][m]),
                                                 prev.cov_att[i][m], cur.cov_att[j][m]),
-            "difference_sigma_deg": float(np.degrees(np.sqrt(max(
-                np.trace(prev.cov_att[i][m]) - np.trace(cur.cov_att[j][m]), 0.0))))}
+            "difference_sigma_deg": float(np.sqrt(max(sig_prev[m] ** 2 - sig_next[m] ** 2, 0.0)))}
 
 
 def _difference_chi2(theta: np.ndarray, P_before: np.ndarray, P_after: np.ndarray) -> float | None:

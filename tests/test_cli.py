@@ -239,8 +239,8 @@ def test_check_and_run_say_when_the_readings_contradict_the_stated_sigma(tmp_pat
     import numpy as np
 
     from smoother.evaluate import attitude_errors_deg
-    from smoother.simulator import simulate, write_case
     from smoother.outputs import read_attitude_csv
+    from smoother.simulator import simulate, write_case
     from smoother.telemetry import read_truth
     from test_ekf import CLEAN
 

@@ -396,7 +396,8 @@ def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
     widened."""
     rescued = {"length_s": 1920.0, "filter_rescue": {"kept": True}}
     tried = {"length_s": 960.0, "filter_rescue": {"kept": False}}
-    batch = {"seed": {"wall_s": 2.5, "widenings": 1}, "solve_s": 7.0, "panels": "on", "model_choice": {"chosen": "flexible"},
+    batch = {"seed": {"wall_s": 2.5, "widenings": 1}, "solve_s": 7.0, "panels": "on",
+             "model_choice": {"chosen": "flexible"},
              "attempts": [{"stages": [{"length_s": 240.0}, tried]}, {"stages": [{"length_s": 240.0}, rescued]}]}
     assert sweep._solver_columns(batch) == {"seed_s": 2.5, "solve_s": 7.0, "attempts": 2, "rescued_stages": 1,
                                             "reseeds": None, "model": "panels", "seed_widenings": 1}
