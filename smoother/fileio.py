@@ -13,6 +13,7 @@ ends, a UTF-8 byte-order mark and blank trailing lines are accepted.
 
 from __future__ import annotations
 
+import csv
 import os
 import re
 import tempfile
@@ -105,7 +106,10 @@ def read_csv_rows(path: str | Path, expected: list[str], what: str = "file",
     want = ",".join(expected)
     if not lines:
         raise CaseError(path, f"{what} is empty: expected a header row '{want}' and one row per line")
-    header = [h.strip() for h in lines[0].split(",")]
+    # Quoted fields (`"x"`, a spreadsheet's or a CSV library's quoting) are read by the csv module; plain
+    # ones by split, several times quicker on a day of telemetry and the same fields.
+    split = (lambda rows: list(csv.reader(rows))) if '"' in text else (lambda rows: [r.split(",") for r in rows])
+    header = [h.strip() for h in split(lines[:1])[0]]
     ok = header == expected if exact else header[: len(expected)] == expected
     if not ok:
         tail = "" if exact else " (further columns may follow)"
@@ -113,7 +117,7 @@ def read_csv_rows(path: str | Path, expected: list[str], what: str = "file",
     if len(lines) == 1:
         raise CaseError(path, f"{what} has a header but no data rows", 1)
     body = lines[1:]
-    rows = [s.split(",") for s in body]
+    rows = split(body)
     n_min = len(expected)
     short = [i for i, r in enumerate(rows) if len(r) < n_min] if min(map(len, rows)) < n_min else []
     if short:

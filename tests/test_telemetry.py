@@ -65,6 +65,22 @@ def test_crlf_extra_columns_upper_case_axis_and_blank_trailing_lines(tmp_path):
     np.testing.assert_array_equal(tel.value, [-1057, -412.5])
 
 
+def test_quoted_fields_are_read_as_csv(tmp_path):
+    # A CSV library's or a spreadsheet's quoting ("x", a quoted time, a quoted comma in a trailing column).
+    text = ('"time_utc","axis","value","note"\n'
+            '"2024-02-22T22:25:00.000Z","x",-1057,"a, b"\n'
+            '2024-02-22T22:25:01.000Z,"Y","-412",plain\n')
+    tel = read_telemetry(write(tmp_path, text))
+    np.testing.assert_array_equal(tel.t_s, [0.0, 1.0])
+    np.testing.assert_array_equal(tel.axis, [0, 1])
+    np.testing.assert_array_equal(tel.value, [-1057, -412])
+
+
+def test_quoted_bad_axis_names_its_line(tmp_path):
+    err = error_of(write(tmp_path, 'time_utc,axis,value\n2024-02-22T22:25:00.000Z,"w",1\n'))
+    assert err.line == 2 and "unknown axis 'w'" in err.problem
+
+
 def test_missing_file(tmp_path):
     err = error_of(tmp_path / "nope.csv")
     assert "not found" in err.problem and err.line is None
