@@ -772,7 +772,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         f = 0.5 * ca.sumsqr(E)
         g = ca.vertcat(g_core, g_lift)
     nlp = {"x": x_nlp, "p": pvec, "f": f, "g": g}
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": settings.max_iter,
+    opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.max_iter": settings.max_iter,
             "ipopt.tol": IPOPT_TOL, "ipopt.acceptable_tol": 1e-5, "ipopt.mu_strategy": "adaptive",
             "ipopt.linear_solver": "mumps", "error_on_fail": False,
             # a trial step that makes the dynamics NaN is IPOPT's to cut back (and a stage that ends so says
