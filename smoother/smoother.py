@@ -177,12 +177,14 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         # span into another minimum (a 4U at 3 deg/s, holdout-6h draw 1: 1920 s white at 1.00, 3840 s at 1.80,
         # its attitude 100-180 deg off over 2400-4200 s), rescued as a failed stage is
         lost = sol.success and prev_white and chi2r > white_limit(n_read)
-        if (not sol.success or lost) and not last and not rigid_stage and prev is not None and prev.success:
+        if (not sol.success or lost) and not rigid_stage and prev is not None and prev.success:
             # the open-loop propagation from the last stage led the solve astray (the flare case's 1920-s
             # stage ran 60 iterations of O(1) attitude steps): start it again from the filter run on from the
             # last stage, as a window starts.  Only as a rescue: started so on every stage, the filter's drift
             # about the field direction led two slow rotators of the global-convergence sweep to white fits
-            # 180 deg off (docs/design/smoother.md)
+            # 180 deg off (docs/design/smoother.md).  The last stage too (varied-missions draw 22, a 3U at
+            # 2.3 deg/s: the whole arc grown from a right 1920-s stage went 85 deg off in 179 iterations and
+            # the arc was rejected after every re-seed; from the filter it converges in 10)
             track = filter_track(prev, arc, float(sub.t_s[-1]), inertia, st, sigma)
             if track is not None:
                 sol_f = solve(sub, inertia, st, model, initial_from(prev, layout, model, arc, inertia,

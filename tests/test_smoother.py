@@ -357,6 +357,37 @@ def test_a_stage_the_propagation_led_astray_is_rescued_from_the_filter(monkeypat
 
 
 @pytest.mark.slow
+def test_the_last_stage_the_propagation_led_astray_is_rescued_from_the_filter(monkeypatch):
+    """As the test above, for the continuation's last stage (the whole arc), rescued since 2026-12-24: the
+    flare case's whole-arc solve from the 1920-s stage's propagation held to 2 iterations is started again
+    from the filter, kept, and the arc ends at 0.268 deg RMS.  Found on varied-missions draw 22 (a 3U at
+    2.3 deg/s): its 1920-s stage in the truth's basin (robust chi2/n 1.04, 2.3 deg RMS), the whole arc grown
+    from it 85 deg off at 2.2 after 179 iterations, and the arc rejected after every re-seed; rescued, it is
+    accepted at 1.03 in 10 iterations (2.6 deg RMS, warned weakly determined with a 1.4-deg sigma)."""
+    from pathlib import Path
+
+    case = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
+    arc, truth = build_arc(case), read_truth(case.folder / "truth.csv")
+    real_solve, calls = sm.solve, []
+
+    def solve(sub, inertia, st, model, init, sigma, **kw):
+        calls.append(round(sub.duration_s))
+        if sub.duration_s >= arc.duration_s - 1.0 and calls.count(calls[-1]) == 1:
+            st = dataclasses.replace(st, max_iter=2)             # the propagated start's solve, unfinished
+        return real_solve(sub, inertia, st, model, init, sigma, **kw)
+
+    monkeypatch.setattr(sm, "solve", solve)
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
+    assert est.success, est.status
+    last = est.stats["attempts"][0]["stages"][-1]
+    assert last["length_s"] >= arc.duration_s - 1.0 and last["filter_rescue"]["kept"], last
+    assert last["filter_rescue"]["propagated_status"] == "Maximum_Iterations_Exceeded"
+    assert last["success"] and last["chi2_robust"] < last["filter_rescue"]["propagated_chi2_robust"]
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
+
+
+@pytest.mark.slow
 def test_a_weakly_determined_answer_gets_a_second_opinion(tmp_path):
     """Global-convergence draw 40 (|ω| 0.09 deg/s, 1 h, model-consistent): the first start's fit is weakly
     determined about the field (12 % of the readings above 1 deg about their weakest axis), so a second start
