@@ -459,14 +459,17 @@ def test_an_answer_found_after_failed_starts_gets_second_opinions_turned_about_t
     determined 74 deg off (robust chi2/n 0.968), which 31444a3 accepted with a 0.62-deg sigma and a plain
     status.  Found after failed starts, the answer gets its turned second opinions; on 2026-12-22 the start turned
     180 deg fitted at 0.940 (the truth's own fit) and was the answer, 0.50 deg RMS off, flagged ambiguous by the
-    white fit it replaced.  Asserted: the opinions ran, and the result is within 2 deg of the truth or says
-    it is ambiguous, never a confident wrong answer."""
+    white fit it replaced.  Since the last stage is rescued from the filter too (2026-12-24) the first start
+    reaches the truth's fit itself (0.9407, its 1920-s and whole-arc stages from the filter), weakly determined,
+    so a second start and the turned opinions run and all come back to it: 0.50 deg RMS, warned weakly
+    determined.  Asserted: the opinions ran, and the result is within 2 deg of the truth or says it is
+    ambiguous, never a confident wrong answer."""
     from smoother.pipeline import estimate
 
     case, arc, truth = _global_convergence_draw(tmp_path, 17, sweep="varied-missions")
     est = estimate(case, arc, "smoother")              # the BLAS on one thread, as the sweeps ran it
     assert est.success, est.status
-    assert any("that led nowhere" in e and "second opinions" in e for e in est.stats["events"])
+    assert any("second opinions from its start turned" in e for e in est.stats["events"])
     turned = [a for a in est.stats["attempts"] if str(a["candidate"]).startswith("turned")]
     assert len(turned) == len(sm.TURNED_STARTS_DEG)
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
