@@ -108,7 +108,12 @@ def read_csv_rows(path: str | Path, expected: list[str], what: str = "file",
         raise CaseError(path, f"{what} is empty: expected a header row '{want}' and one row per line")
     # Quoted fields (`"x"`, a spreadsheet's or a CSV library's quoting) are read by the csv module; plain
     # ones by split, several times quicker on a day of telemetry and the same fields.
-    split = (lambda rows: list(csv.reader(rows))) if '"' in text else (lambda rows: [r.split(",") for r in rows])
+    if '"' in text:
+        def split(rows):
+            return list(csv.reader(rows, skipinitialspace=True))
+    else:
+        def split(rows):
+            return [r.split(",") for r in rows]
     header = [h.strip() for h in split(lines[:1])[0]]
     ok = header == expected if exact else header[: len(expected)] == expected
     if not ok:

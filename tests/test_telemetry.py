@@ -69,7 +69,7 @@ def test_quoted_fields_are_read_as_csv(tmp_path):
     # A CSV library's or a spreadsheet's quoting ("x", a quoted time, a quoted comma in a trailing column).
     text = ('"time_utc","axis","value","note"\n'
             '"2024-02-22T22:25:00.000Z","x",-1057,"a, b"\n'
-            '2024-02-22T22:25:01.000Z,"Y","-412",plain\n')
+            '2024-02-22T22:25:01.000Z, "Y", "-412",plain\n')
     tel = read_telemetry(write(tmp_path, text))
     np.testing.assert_array_equal(tel.t_s, [0.0, 1.0])
     np.testing.assert_array_equal(tel.axis, [0, 1])
