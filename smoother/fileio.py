@@ -6,9 +6,10 @@ reader (or a crashed run) never sees half a file.
 
 `read_csv_rows` is the one CSV reader behind telemetry, truth and attitude
 files: it reports the *file line number* of every problem through
-`CaseError(path, problem, line)`.  The files it reads are plain comma-separated
-numbers and ISO times (no quoting), so a line is split on commas; CRLF line
-ends, a UTF-8 byte-order mark and blank trailing lines are accepted.
+`CaseError(path, problem, line)`.  The files it reads are comma-separated
+numbers and ISO times, so a line is split on commas; quoted fields (a CSV
+library's or a spreadsheet's `"x"`), CRLF line ends, a UTF-8 byte-order mark
+and blank trailing lines are accepted.
 """
 
 from __future__ import annotations
