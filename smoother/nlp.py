@@ -660,7 +660,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
                         *([ca.vec(Fl)] if nfe else []))
     wfull = ca.vertcat(wvec, lifted)
     slope0 = _carries_slope(nf, dipole_on, nm)
-    nz = 14 + 3 * nf + (3 if nfe else 0) + (3 if slope0 else 0)   # the arrival cost's z0, `_z0_map`
+    nz = _z0_length(nf, bool(nfe), slope0)      # the arrival cost's z0, `_z0_map`
     # parameters
     P = {
         "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M),
@@ -1050,14 +1050,14 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     # an arrival cost holds the earlier windows' information *with* their priors: the faces' prior and
     # the field error's stationary prior at the first knot are then not applied again
     n_prior = len(prior.mean) if prior.active else 0
-    carried = {"faces": bool(model.n_faces) and n_prior >= 14 + 3 * model.n_faces,
-               "field": bool(model.n_field) and n_prior >= 17 + 3 * model.n_faces,
+    carried = {"faces": bool(model.n_faces) and n_prior >= _z0_length(model.n_faces, False, False),
+               "field": bool(model.n_field) and n_prior >= _z0_length(model.n_faces, True, False),
                "slope": carries_slope(model) and n_prior == nz}
     if carried["slope"] and accel == 0.0 and len(prior_m):
         # the first interval's walk increment is in the carried slope's information already
         prior_m = np.concatenate([[OFF_SIGMA], prior_m[1:]])
     if prior.active:
-        if len(prior.mean) not in (14, 14 + 3 * model.n_faces, nz):
+        if len(prior.mean) not in (len(Z0_NAMES), _z0_length(model.n_faces, False, False), nz):
             raise ValueError(f"an arrival cost of {len(prior.mean)} components for a model with {nz}")
         z0_mean[:len(prior.mean)] = prior.mean       # a shorter prior leaves the faces and field error free
         z0_info[:len(prior.mean), :len(prior.mean)] = prior.sqrt_info
@@ -1683,7 +1683,12 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
 def z0_size(model: Model) -> int:
     """Components of the arrival-cost vector z0: `Z0_NAMES`, the faces' 3F, the field error's 3 if on, the
     dipole's slope's 3 if carried (`carries_slope`)."""
-    return 14 + 3 * model.n_faces + (3 if model.n_field else 0) + (3 if carries_slope(model) else 0)
+    return _z0_length(model.n_faces, bool(model.n_field), carries_slope(model))
+
+
+def _z0_length(n_faces: int, field: bool, slope: bool) -> int:
+    """z0's length, in its order: `Z0_NAMES`, the faces' 3 each, the field error's 3, the dipole's slope's 3."""
+    return len(Z0_NAMES) + 3 * n_faces + (3 if field else 0) + (3 if slope else 0)
 
 
 def carries_slope(model: Model) -> bool:

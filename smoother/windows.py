@@ -57,6 +57,7 @@ from . import nlp
 from . import smoother as sm
 from .arc import Arc
 from .errors import SmootherError
+from .evaluate import CHI2_3_95
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings, WindowSettings
 
@@ -763,7 +764,7 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
         # the seams against the windows' covariances (`_difference_chi2`): chi-square of 3 dof each when right
         "seam_difference_chi2": {"n": len(chi2), "mean": float(np.mean(chi2)) if chi2 else None,
                                  "max": float(np.max(chi2)) if chi2 else None,
-                                 "above_95": int(np.sum(np.asarray(chi2) > 7.815))},
+                                 "above_95": int(np.sum(np.asarray(chi2) > CHI2_3_95))},
         "sigma_meas_source": sigma_source, "n_readings": int(len(t)),
         "chi2_robust": float(np.mean(np.minimum((res / sigma) ** 2, 25.0))),
         "iterations": int(sum(r["iterations"] for r in records)),
