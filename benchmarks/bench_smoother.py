@@ -74,7 +74,8 @@ rms_nT = 30.0
 def least_squares_single_shooting(case, arc):
     """scipy least_squares over the seed's 9 unknowns (attitude, rate, dipole; k and offsets projected out)
     on the whole arc by single shooting, from the same DE seed as the smoother; an Estimate without
-    covariance (sigma_att from the Gauss-Newton covariance of the 9 unknowns is not mapped: zeros)."""
+    covariance (sigma_att from the Gauss-Newton covariance of the 9 unknowns is not mapped: zeros).  The
+    attitude and rate at the readings are the propagation's (the rate linear between its steps)."""
     from scipy.optimize import least_squares
 
     from smoother import dynamics as dyn
@@ -91,21 +92,23 @@ def least_squares_single_shooting(case, arc):
     fit = least_squares(lambda z: sd._residuals(z[None], arc, prop, inertia)[0], z0, method="lm", x_scale="jac")
     x0, m = sd.decode(fit.x)
     states = sd.propagate(x0[None], prop, m[None], inertia)
-    q = sd.quaternions_at_readings(states, prop)[0]
+    q = sd.quaternions_at_readings(states, prop)[:, 0]      # (N, P, 4): the one trajectory's
+    f = prop.frac[:, None]
+    omega = (1.0 - f) * states[prop.left, 0, 4:] + f * states[prop.left + 1, 0, 4:]
     k, c, rss = sd.fit_scale_offsets(sd.body_field_at_readings(states, prop, arc), arc)
     n = arc.n
     b = sd.body_field_at_readings(states, prop, arc)[0]
     resid = arc.y - k[0] * b - arc.onehot() @ c[0]
     nan3 = np.full((1, 3), np.nan)
     est = Estimate(method="least-squares", epoch0=arc.epoch0, t_s=arc.t_s.copy(), q=q,
-                   omega_body_rad_s=np.zeros((n, 3)), cov_att_rad2=np.repeat(np.eye(3)[None] * 1e-12, n, 0),
+                   omega_body_rad_s=omega, cov_att_rad2=np.repeat(np.eye(3)[None] * 1e-12, n, 0),
                    sigma_omega_rad_s=np.zeros((n, 3)), k=float(k[0]), sigma_k=float("nan"),
                    bias_nT=ParameterSeries(t_s=arc.t_s[:1], value=(c[0] / k[0])[None], sigma=nan3),
                    dipole_Am2=ParameterSeries(t_s=arc.t_s[:1], value=np.asarray(m)[None], sigma=nan3),
                    residual=resid, sigma_meas=arc.sigma or 1.0,
                    status=f"least_squares status {fit.status}", success=bool(fit.success),
                    stats={"seed": {"wall_s": seed_s}, "solve_s": time.perf_counter() - t0 - seed_s,
-                          "iterations": int(fit.nfev)})
+                          "iterations": int(fit.nfev)})     # lm: residual evaluations, its finite differences counted
     return est
 
 
