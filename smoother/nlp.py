@@ -817,6 +817,24 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
             H = ca.triu(sig * ca.mtimes(J.T, J))
         opts["hess_lag"] = ca.Function("nlp_hess_l", [x_nlp, pvec, sig, lam_g], [H],
                                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    elif settings.robust == "huber" and not lifted_residuals:
+        # the exact Hessian of the Lagrangian with the kernel's own curvature ρ''(r) = a⁻³ replaced by IRLS's
+        # weight ρ'(r)/r = 1/a (a = sqrt(1 + (r/δ)²)): Newton's step on the quadratic that majorises the
+        # kernel at the point, the dynamics' second derivatives kept.  ∇²(½ Σ w̄ r² + ½|E_prior|²) + ∇²(λᵀg)
+        # with w̄ = 1/a at the point, held (an input, not differentiated).  With ρ'' the step trusts the
+        # kernel's flat far part: from a start whose readings lay beyond δ IPOPT's cost rose 167 -> 1e5
+        # and the solve hit its iteration limit (docs/design/smoother.md)
+        sig = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", g.shape[0])
+        r_sym = normalised(e_raw)
+        wbar = ca.MX.sym("wbar", r_sym.shape[0])
+        surrogate = sig * (0.5 * ca.sumsqr(ca.sqrt(wbar) * r_sym) + 0.5 * ca.sumsqr(E_prior)) + ca.dot(lam_g, g)
+        hess_held = ca.Function("nlp_hess_held", [x_nlp, pvec, wbar, sig, lam_g],
+                                [ca.triu(ca.hessian(surrogate, x_nlp)[0])])
+        irls = ca.Function("irls_weight", [x_nlp, pvec], [1.0 / ca.sqrt(1.0 + (r_sym / P["huber"]) ** 2)])
+        opts["hess_lag"] = ca.Function("nlp_hess_l", [x_nlp, pvec, sig, lam_g],
+                                       [hess_held(x_nlp, pvec, irls(x_nlp, pvec), sig, lam_g)],
+                                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     history: list = []
     solver = ca.nlpsol("smoother", "ipopt", nlp, opts)
     index = {}

@@ -99,9 +99,9 @@ class SmootherSettings:
     robust: str = _f("huber", "loss on normalised residuals: l2 or huber", choices=("l2", "huber"))
     huber_threshold: float = _f(3.0, "Huber threshold in units of the noise sigma", minimum=0.0,
                                 exclusive_minimum=True)
-    hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact (CasADi's Hessian of the Lagrangian; "
-                      "with robust = huber it did not converge from near-truth starts, docs/design/smoother.md: "
-                      "for measurement only)", choices=("gauss-newton", "exact"))
+    hessian: str = _f("gauss-newton", "IPOPT Hessian: gauss-newton or exact (the Hessian of the Lagrangian, with "
+                      "robust = huber the kernel's curvature taken as IRLS's weight; docs/design/smoother.md: "
+                      "for measurement)", choices=("gauss-newton", "exact"))
     max_iter: int = _f(200, "IPOPT iteration limit of the final solve", minimum=1)
     stage_max_iter: int = _f(60, "IPOPT iteration limit of the intermediate continuation stages", minimum=1)
     chi2_accept: float = _f(2.0, "largest accepted robust chi-square per reading before re-seeding; with the "

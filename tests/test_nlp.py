@@ -7,6 +7,8 @@ same path a user's case takes (case.toml -> pipeline.build_arc).
 
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -266,6 +268,42 @@ def _knotted_400s(short_case, perturbation, seed):
     init = _truth_initial(arc, truth, layout, model)
     init.x_nodes = init.x_nodes + perturbation * np.random.default_rng(seed).standard_normal(init.x_nodes.shape)
     return arc, dyn.Inertia(case.inertia_kg_m2), settings, layout, model, init
+
+
+def test_the_exact_hessian_with_the_huber_kernel_takes_irls_curvature_and_converges(short_case, monkeypatch):
+    """``hessian = exact`` with the pseudo-Huber kernel: IPOPT's Hessian is CasADi's exact Hessian of the
+    Lagrangian with each reading's kernel curvature ρ''(r) = a⁻³ raised to IRLS's ρ'(r)/r = 1/a, i.e. plus
+    Σ 2(a − 1)/a ∇e ∇eᵀ in the kernel root e (ψ'(r)² = (1 + a)/(2a²), a = 1 + e²/(2δ²)); and it solves the
+    knotted 400-s arc from a start whose readings lie beyond the threshold, where the plain exact Hessian hit
+    its iteration limit with the cost rising 167 -> 1e5, to the Gauss-Newton solve's optimum."""
+    arc, inertia, settings, layout, model, init = _knotted_400s(short_case, 1e-3, seed=5)
+    exact = dataclasses.replace(settings, hessian="exact")
+    monkeypatch.setattr(nlp, "_SOLVERS", {})
+    prob = nlp.get_problem(inertia, layout, model, exact)
+    sym = prob.symbols["nlp"]
+    x, pv = sym["x"], sym["p"]
+    p = nlp._parameters(prob, arc, layout, model, exact, 1.0, init.k, nlp.Prior())
+    rng = np.random.default_rng(8)
+    xv = np.array(prob.expand_fn(nlp._pack(prob, init, init.k, model, layout.M), p)).ravel()
+    lam = rng.standard_normal(sym["g"].shape[0])
+    H = np.array(ca.densify(prob.solver.get_function("nlp_hess_l")(xv, p, 1.0, lam)))
+    lag = sym["f"] + ca.dot(ca.DM(lam), sym["g"])
+    H_exact = np.array(ca.densify(ca.Function("h", [x, pv], [ca.triu(ca.hessian(lag, x)[0])])(xv, p)))
+    J_E, E = (np.array(ca.densify(v)) for v in
+              ca.Function("e", [x, pv], [ca.jacobian(prob.symbols["E"], x), prob.symbols["E"]])(xv, p))
+    n_read = layout.M * layout.S
+    e = E.ravel()[:n_read]
+    a = 1.0 + e ** 2 / (2.0 * settings.huber_threshold ** 2)
+    assert a.max() > 1.5                          # readings well beyond the threshold at this start
+    J_e = J_E[:n_read]
+    expected = H_exact + np.triu(J_e.T @ ((2.0 * (a - 1.0) / a)[:, None] * J_e))
+    np.testing.assert_allclose(H, expected, rtol=1e-8, atol=1e-8 * np.abs(expected).max())
+    gn = nlp.solve(arc, inertia, settings, model, init, 1.0, layout=layout)
+    ex = nlp.solve(arc, inertia, exact, model, init, 1.0, layout=layout)
+    assert ex.success and gn.success
+    assert ex.cost == pytest.approx(gn.cost, rel=1e-8)
+    d = np.sqrt(np.diag(nlp.covariance(gn)))
+    assert np.max(np.abs(ex.w_opt - gn.w_opt) / d) < 1e-3
 
 
 def test_a_warm_solve_with_lifted_residuals_finds_the_same_solution(short_case):
