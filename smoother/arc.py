@@ -28,6 +28,10 @@ class Arc:
     - ``sigma`` 1-sigma reading noise (sensor units) if the case gives it, else None
     - ``sigma_warning`` what the readings say against the case's sigma, when they contradict it (`checked_sigma`)
     - ``sigma_stated`` the case's sigma when ``sigma`` is the readings' own instead (`checked_sigma`), else None
+    - ``weight`` (N,) each reading's weight, sigma over its own noise (`with_jitter`: timing jitter makes a
+      reading whose value changes fast noisier), or None: all 1
+    - ``jitter_s`` the timing jitter the readings show (`jitter_estimate`), when it is weighted for, else None
+    - ``sigma_white`` the readings' noise apart from the jitter, estimated with it (`with_jitter`), else None
     """
 
     epoch0: np.datetime64
@@ -40,6 +44,9 @@ class Arc:
     sigma: float | None = None
     sigma_warning: str | None = field(default=None, compare=False)
     sigma_stated: float | None = field(default=None, compare=False)
+    weight: np.ndarray | None = field(default=None, repr=False, compare=False)
+    jitter_s: float | None = field(default=None, compare=False)
+    sigma_white: float | None = field(default=None, compare=False)
 
     @property
     def n(self) -> int:
@@ -55,14 +62,17 @@ class Arc:
 
     def slice(self, start_s: float, stop_s: float) -> "Arc":
         """The readings with ``start_s <= t_s <= stop_s`` (same epoch0)."""
-        keep = (self.t_s >= start_s) & (self.t_s <= stop_s)
-        return replace(self, t_s=self.t_s[keep], axis=self.axis[keep], y=self.y[keep],
-                       b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep])
+        return self.mask((self.t_s >= start_s) & (self.t_s <= stop_s))
 
     def mask(self, keep: np.ndarray) -> "Arc":
         """The readings where ``keep`` is true (held-out validation, outlier removal)."""
         return replace(self, t_s=self.t_s[keep], axis=self.axis[keep], y=self.y[keep],
-                       b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep])
+                       b_gcrf_nT=self.b_gcrf_nT[keep], r_gcrf_km=self.r_gcrf_km[keep],
+                       weight=None if self.weight is None else self.weight[keep])
+
+    def weights(self) -> np.ndarray:
+        """(N,) each reading's weight: sigma over its own noise (1 without a jitter model)."""
+        return np.ones(self.n) if self.weight is None else self.weight
 
 
 #: Orders of the differences `noise_sigma_from_data` takes, the smallest estimate kept.
@@ -132,11 +142,168 @@ def noise_sigma_from_data(arc: Arc) -> float:
     the eighth 1.20; the shipped cases 1.06-1.13 / 1.00-1.09 / 1.01-1.07
     against 1.04).
     """
+    if arc.sigma_white is not None:              # estimated beside the timing jitter (`with_jitter`)
+        return float(arc.sigma_white)
     estimates = noise_estimates(arc)
     if not estimates:
         return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
     # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
     return float(max(min(estimates.values()), 0.05))
+
+
+#: Same-axis readings on each side of a reading that `reading_rates` fits its local cubic to.
+RATE_HALF_WINDOW = 4
+#: The order of the differences `jitter_estimate` reads the readings' scatter from (the middle of
+#: `NOISE_DIFFERENCE_ORDERS`), and the bins of the readings' rates it reads it in.
+JITTER_ORDER = 6
+JITTER_BINS = 10
+#: Timing jitter is weighted for when the variance it adds at the readings' RMS rate is at least this share
+#: of the white noise's: 0 to 0.018 where there is none (the shipped cases, a holdout-defects draw simulated
+#: without it), 3.2 with 0.16 s of it on that draw (docs/design/smoother.md).
+JITTER_SHARE = 0.1
+#: ... and its likelihood ratio against no jitter at least this (a 15-min arc without jitter: 0.077 of share;
+#: the ratio's 99.9 % point for one degree of freedom is 10.8, and the overlapping differences inflate it).
+JITTER_LR = 30.0
+
+
+def reading_rates(arc: Arc) -> np.ndarray:
+    """(N,) how fast each reading's value changes, sensor units/s, from the readings alone.
+
+    The slope at each reading of the cubic least-squares fit to it and its
+    `RATE_HALF_WINDOW` same-axis neighbours on each side; NaN where those
+    span a gap (a step longer than `NOISE_GAP_FACTOR` times the axis' median
+    spacing) or the arc's end.  At the reference cadence (3 s between an
+    axis' readings) the window spans 24 s: 36 deg of rotation at 1.5 deg/s.
+    """
+    h = RATE_HALF_WINDOW
+    out = np.full(arc.n, np.nan)
+    for a in range(3):
+        idx = np.flatnonzero(arc.axis == a)
+        if len(idx) < 2 * h + 1:
+            continue
+        t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
+        dt = np.diff(t)
+        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
+        ok = np.all(np.lib.stride_tricks.sliding_window_view(short, 2 * h), axis=1)
+        T = np.lib.stride_tricks.sliding_window_view(t, 2 * h + 1)
+        Y = np.lib.stride_tricks.sliding_window_view(y, 2 * h + 1)
+        scale = np.maximum(T[:, -1] - T[:, 0], 1e-9)[:, None]
+        u = (T - T[:, h:h + 1]) / scale                         # the centre at 0, the window within [-1, 1]
+        V = np.stack([np.ones_like(u), u, u * u, u ** 3], axis=2)
+        coef = np.linalg.solve(np.einsum("wki,wkj->wij", V, V), np.einsum("wki,wk->wi", V, Y)[..., None])[..., 0]
+        slope = coef[:, 1] / scale[:, 0]
+        out[idx[h:len(idx) - h][ok]] = slope[ok]
+    return out
+
+
+def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
+    """The readings' white noise and timing jitter: (sigma_white, jitter_s, rms_rate, likelihood ratio), or None.
+
+    A reading stamped δ off its true instant is off by δ times its value's
+    rate, so jitter of RMS τ adds τ² ẏ² to the variance of a reading
+    changing at ẏ.  The readings' `JITTER_ORDER` divided differences (which
+    keep white noise at its variance and cancel the smooth signal,
+    `_divided_differences`) are binned by the rate at their centre
+    (`reading_rates`, `JITTER_BINS` bins of equal count), each bin's variance
+    read robustly (median absolute deviation: outliers do not count), and
+    v = σ² + τ² ẏ² fitted to the bins (non-negative least squares); then
+    σ and τ by the Gaussian likelihood of the differences within 5 sigma of
+    that fit, and its ratio against τ = 0 (twice the log-likelihood gained;
+    the differences overlap, so it counts each reading several times: a
+    pessimistic test).  None with fewer than 20 differences a bin.
+    """
+    from scipy.optimize import minimize, nnls
+
+    rates = reading_rates(arc)
+    D, R = [], []
+    for a in range(3):
+        idx = np.flatnonzero(arc.axis == a)
+        if len(idx) < JITTER_ORDER + 6:
+            continue
+        t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
+        dt = np.diff(t)
+        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
+        d = _divided_differences(t, y, JITTER_ORDER)
+        ok = np.all(np.lib.stride_tricks.sliding_window_view(short, JITTER_ORDER), axis=1)
+        r = rates[idx[JITTER_ORDER // 2:len(idx) - JITTER_ORDER // 2]]
+        ok &= np.isfinite(r)
+        D.append(d[ok])
+        R.append(r[ok])
+    D, R = (np.concatenate(v) if v else np.zeros(0) for v in (D, R))
+    if len(D) < 20 * JITTER_BINS:
+        return None
+    order = np.argsort(np.abs(R), kind="stable")
+    bins = np.array_split(order, JITTER_BINS)
+    x = np.array([np.mean(R[b] ** 2) for b in bins])
+    v = np.array([(1.4826 * np.median(np.abs(D[b]))) ** 2 for b in bins])
+    (s2, t2), _ = nnls(np.column_stack([np.ones(JITTER_BINS), x]), v)
+    # then the Gaussian likelihood of the differences within 5 sigma of that model (a bin's median absolute
+    # deviation reads a mix of variances low, most where the bin's rates span the most: the lowest bin)
+    keep = D ** 2 <= 25.0 * (s2 + t2 * R ** 2 + 1e-300)
+    d2, r2 = D[keep] ** 2, R[keep] ** 2
+
+    def nll(p):
+        var = np.exp(2.0 * p[0]) + np.exp(2.0 * p[1]) * r2
+        return 0.5 * float(np.sum(np.log(var) + d2 / var))
+
+    start = [0.5 * np.log(max(s2, 1e-12)), 0.5 * np.log(max(t2, 1e-12))]
+    fit = minimize(nll, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6})
+    p = fit.x
+    # the likelihood ratio against no jitter (the white variance alone: its maximum at the mean square)
+    lr = 2.0 * (0.5 * len(d2) * (np.log(np.mean(d2)) + 1.0) - fit.fun)
+    return float(np.exp(p[0])), float(np.exp(p[1])), float(np.sqrt(np.mean(R ** 2))), float(max(lr, 0.0))
+
+
+def with_jitter(arc: Arc) -> Arc | None:
+    """The arc weighted for the timing jitter its readings show, or None when they show too little.
+
+    Each reading is weighted by σ / sqrt(σ² + τ² ẏ²) (`reading_rates` gives
+    ẏ; an axis' RMS rate where it is NaN), τ and the white noise from
+    `jitter_estimate`, taken when the variance the jitter adds at the RMS
+    rate is at least `JITTER_SHARE` of the white noise's, and not where the
+    orders of the differences disagree (`NOISE_ORDERS_AGREE`: a fast
+    tumble's leak, which grows with the rate too).  σ is the case's when the
+    white noise does not contradict it (`SIGMA_CONTRADICTED`), else the white
+    noise itself, as `checked_sigma` replaces a contradicted sigma; without a
+    case's sigma the white noise is the arc's estimate (``sigma_white``,
+    `noise_sigma_from_data`).  Without the weights the readings are weighted
+    alike by their scatter, a median-based figure that a mix of still and
+    fast-changing readings puts below their RMS: a right fit then fails the
+    acceptance test (a held-out draw at 2.8 deg/s with 0.16 s of jitter,
+    0.34 deg RMS, rejected at robust chi2/n 2.46; weighted, accepted at 1.21,
+    0.11 deg RMS, docs/design/smoother.md).
+    """
+    orders = noise_estimates(arc)
+    if orders and max(orders.values()) > NOISE_ORDERS_AGREE * min(orders.values()):
+        return None                   # the differences hold the signal's leak (a fast tumble), not only noise
+    est = jitter_estimate(arc)
+    if est is None:
+        return None
+    white, tau, rms_rate, lr = est
+    if (tau * rms_rate) ** 2 < JITTER_SHARE * white ** 2 or lr < JITTER_LR:
+        return None
+    changes: dict = {"jitter_s": tau}
+    if arc.sigma is None:
+        base = changes["sigma_white"] = white
+        told = "the case gives no sigma: the white noise's is used"
+    elif white > SIGMA_CONTRADICTED * arc.sigma:
+        base = changes["sigma"] = white
+        changes["sigma_stated"] = arc.sigma
+        told = f"the white noise is {white / arc.sigma:.2f}x the case's sigma ({arc.sigma:.3g}) and replaces it"
+    else:
+        base = arc.sigma
+        told = f"the case's sigma {arc.sigma:.3g} kept"
+    rates = reading_rates(arc)
+    for a in range(3):
+        sel = (arc.axis == a) & ~np.isfinite(rates)
+        known = rates[(arc.axis == a) & np.isfinite(rates)]
+        rates[sel] = np.sqrt(np.mean(known ** 2)) if len(known) else rms_rate
+    changes["weight"] = base / np.sqrt(base ** 2 + (tau * rates) ** 2)
+    changes["sigma_warning"] = (
+        f"the readings show {1e3 * tau:.0f} ms of timing jitter: their scatter grows with how fast each changes "
+        f"({white:.3g} sensor units where still, {np.sqrt(white ** 2 + (tau * rms_rate) ** 2):.3g} at the RMS rate "
+        f"{rms_rate:.3g} units/s); each reading is weighted by its own noise ({told})")
+    return replace(arc, **changes)
 
 
 #: A case's sigma is contradicted by its readings when their scatter, estimated from every order of
@@ -152,7 +319,8 @@ SIGMA_OVERSTATED = 2.0
 
 
 def checked_sigma(arc: Arc) -> Arc:
-    """The arc with the case's sigma, or with the readings' own where they contradict it.
+    """The arc with the case's sigma, or with the readings' own where they contradict it, weighted for the
+    timing jitter its readings show (`with_jitter`) when they show it.
 
     A case's sigma below its readings' scatter makes every fit of them look
     wrong: the smoother's acceptance test rejected the right answer after
@@ -167,6 +335,9 @@ def checked_sigma(arc: Arc) -> Arc:
     raises them) it is warned about: the acceptance test then passes fits
     the readings refute and the uncertainties are pessimistic.
     """
+    jittered = with_jitter(arc)
+    if jittered is not None:
+        return jittered
     if arc.sigma is None:
         return arc
     est = noise_estimates(arc)

@@ -445,10 +445,12 @@ def step_grid(arc: Arc, max_step_s: float) -> StepGrid:
 
 
 def _filter_inputs(arc: Arc, model: "FilterModel", grid: "StepGrid", sigma_meas: float):
-    """What `filter_forward` and `filter_bank` read: the layout, the readings, the grid, the noise levels."""
+    """What `filter_forward` and `filter_bank` read: the layout, the readings, the grid, the noise levels
+    (R per reading: sigma_meas² over the reading's weight², `Arc.weights`)."""
     L = model.layout
     return (L, L.n_err, np.asarray(arc.y, dtype=float), arc.onehot(), arc.b_gcrf_nT, grid.t_s, grid.b_gcrf_nT,
-            grid.r_gcrf_km, grid.sun_gcrf, grid.lit, grid.at, sigma_meas ** 2, model.sigma_torque_Nm ** 2,
+            grid.r_gcrf_km, grid.sun_gcrf, grid.lit, grid.at, (sigma_meas / arc.weights()) ** 2,
+            model.sigma_torque_Nm ** 2,
             model.rates(), model.field_nT ** 2 if L.field is not None else 0.0, GATE_SIGMA ** 2,
             np.eye(L.n_err))
 
@@ -575,7 +577,7 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
     flag = ((ridx >= start) & (ridx < stop)).astype(float)
     ri = np.clip(ridx, 0, len(y) - 1)
     fields = {"h": hs, "b0": b[prev_b], "b1": b[steps], "r0": r[prev_b], "r1": r[steps], "sun": sun[prev_b],
-              "lit": lit[prev_b], "bg": bg[ri], "sel": onehot[ri], "y": y[ri], "flag": flag}
+              "lit": lit[prev_b], "bg": bg[ri], "sel": onehot[ri], "y": y[ri], "flag": flag, "R": R[ri]}
     N = FILTER_CHUNK
     trigger, args, res, _, lock = _chunk_buffer(tuple(np.asarray(inertia.J, dtype=float).ravel()),
                                        tuple(np.asarray(model.normals).ravel()), L, N)
@@ -584,8 +586,9 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
         args[0][:, 0] = x0
         args[1][:] = P0
         args[2][:] = 0.0
-        for v, c in zip(args[14:], (k, R, var_tau, None, var_f, gate2, model.field_tau_s)):
-            v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
+        for v, c in zip(args[14:], (k, None, var_tau, None, var_f, gate2, model.field_tau_s)):
+            if v is not args[15]:                             # R: per step, below
+                v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
         xs_f, Ps_f, xs_p, Ps_p, phis, nus, Ss, d2s, uses = [], [], [], [], [], [], [], [], []
         n_steps = len(steps)
 
@@ -600,6 +603,8 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
                 v[:, :m] = f.T if f.ndim == 2 else f[None, :]
                 # padding: zero-length steps without a reading (the state passes unchanged)
                 v[:, m:] = v[:, m - 1:m] if nm in ("b0", "b1", "r0", "r1", "sun", "bg", "sel") else 0.0
+            args[15][0, :m] = fields["R"][sl]
+            args[15][0, m:] = args[15][0, m - 1]
             trigger()
             xa, Pa, ra, xp, Pp, ph, nu, S, d2, use = res
             xs_f.append(xa[:, :m].T.copy()), xs_p.append(xp[:, :m].T.copy())
@@ -685,7 +690,7 @@ def filter_bank(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0
             Hm = Hx.full().reshape(K, n_err)
             nu = y[i] - hx.full().ravel()
             PH = np.einsum("kij,kj->ki", P, Hm)
-            S = np.einsum("ki,ki->k", Hm, PH) + R
+            S = np.einsum("ki,ki->k", Hm, PH) + R[i]
             d2 = nu * nu / S
             use = (d2 <= gate2) | (rejected >= GATE_MAX_CONSECUTIVE)
             Kg = PH / S[:, None]
@@ -694,7 +699,7 @@ def filter_bank(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float, x0
             x[:, 0:4] = q_new / np.linalg.norm(q_new, axis=1, keepdims=True)
             x[:, 4:] += dx[:, 3:]
             IKH = eye[None] - Kg[:, :, None] * Hm[:, None, :]
-            P_new = IKH @ P @ IKH.transpose(0, 2, 1) + R * Kg[:, :, None] * Kg[:, None, :]
+            P_new = IKH @ P @ IKH.transpose(0, 2, 1) + R[i] * Kg[:, :, None] * Kg[:, None, :]
             P = np.where(use[:, None, None], 0.5 * (P_new + P_new.transpose(0, 2, 1)), P)
             rejected = np.where(use, 0, rejected + 1)
             for m in range(K):

@@ -1041,7 +1041,8 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     oh[has] = arc.onehot()[ridx]
     y = np.zeros((M, S))
     y[has] = arc.y[ridx]
-    w = has.astype(float)
+    w = np.zeros((M, S))
+    w[has] = arc.weights()[ridx]                 # 1, or sigma over the reading's own noise (`arc.with_jitter`)
     ca_, cb_ = slot_coefficients(layout)
     mid = 0.5 * (layout.node_t_s[:-1] + layout.node_t_s[1:])
     Wc = hat_weights(mid, model.bias_knots_s)
@@ -1916,7 +1917,7 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict,
     ridx = ridx[order]
     xs = sol.x_slots[has][order]
     q = xs[:, :4] / np.linalg.norm(xs[:, :4], axis=1, keepdims=True)
-    e = sol.e_raw[has][order]
+    e = sol.e_raw[has][order] / arc.weights()[ridx]        # the readings' own residuals, not the weighted ones
     ix = sol.problem.index
     kref = float(sol.k / sol.w_opt[ix["k"]][0])
     ik = ix["k"].start

@@ -80,6 +80,7 @@ class Estimate:
     success: bool
     stats: dict = field(default_factory=dict)
     field_error_gcrf_nT: ParameterSeries | None = None
+    reading_weight: np.ndarray | None = None        # (N,) sigma over each reading's own noise (`Arc.weights`)
 
     @property
     def sigma_att_rad(self) -> np.ndarray:
@@ -92,7 +93,8 @@ class Estimate:
         return float(np.sqrt(np.mean(self.residual ** 2)))
 
     def residual_inliers(self, clip: float = OUTLIER_SIGMAS) -> tuple[float, int] | None:
-        """RMS of the residuals within ``clip`` reading sigmas (sensor units), and how many lie beyond.
+        """RMS of the residuals within ``clip`` reading sigmas (sensor units; each reading's own sigma where
+        they are weighted, ``reading_weight``), and how many lie beyond.
 
         The plain RMS is the outliers' on telemetry with a few wild readings (the shipped 24-h case:
         4.57 counts at a 1.04-count sigma, from 0.2 % of the readings at ~200 sigma).  None when
@@ -101,5 +103,6 @@ class Estimate:
         if not len(np.atleast_1d(self.residual)) or not (np.isfinite(self.sigma_meas) and self.sigma_meas > 0):
             return None
         r = np.abs(np.asarray(self.residual, dtype=float))
-        keep = r <= clip * self.sigma_meas
+        w = 1.0 if self.reading_weight is None else self.reading_weight    # a jittered reading's own sigma
+        keep = r * w <= clip * self.sigma_meas
         return (float(np.sqrt(np.mean(r[keep] ** 2))) if np.any(keep) else float("nan")), int(np.sum(~keep))

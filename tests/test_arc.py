@@ -80,18 +80,58 @@ def test_a_fast_tumbles_leak_is_not_taken_for_a_contradicted_sigma():
     assert checked_sigma(arc).sigma == arc.sigma
 
 
-def test_timing_jitter_contradicts_the_stated_sigma_and_the_case_is_run_with_the_readings_own(tmp_path):
-    """Timing jitter adds white noise the stated sigma leaves out (50 ms at 1.5 deg/s on a flare-like arc: 1.51
-    counts of scatter for a stated 1.04; the smoother rejected the right answer there after re-seeding for 6 min,
-    robust chi2/n 2.04): `pipeline.build_arc` weights the arc by the readings' scatter instead and says so."""
+@pytest.mark.parametrize("jitter_s", [0.0, 0.05, 0.1])
+def test_timing_jitter_is_estimated_from_the_readings_and_each_reading_weighted_by_its_own_noise(tmp_path, jitter_s):
+    """Timing jitter of RMS τ adds τ² ẏ² to a reading changing at ẏ (a flare-like arc at 1.5 deg/s, 15 min,
+    1 count of noise): `arc.jitter_estimate` reads τ from the readings alone within 20 %, and
+    `pipeline.build_arc` weights each reading by σ / sqrt(σ² + τ² ẏ²), the case's sigma kept, and says so;
+    without jitter its estimate stays below the share and the likelihood ratio that are weighted for
+    (`JITTER_SHARE`, `JITTER_LR`) and the arc is as before.  (Weighted alike by the readings' scatter, the smoother once rejected the right answer of such an
+    arc after re-seeding for 6 min, robust chi2/n 2.04.)"""
+    from smoother.arc import JITTER_LR, JITTER_SHARE, jitter_estimate, reading_rates
     from smoother.case import load_case
     from smoother.pipeline import build_arc
     from smoother.simulator import write_case
 
-    sim = simulate(CLEAN.replace(run={"duration_s": 900.0}, sensor={"jitter_s": 0.1}))
+    sim = simulate(CLEAN.replace(run={"duration_s": 900.0}, sensor={"jitter_s": jitter_s}))
     write_case(sim, tmp_path)
     arc = build_arc(load_case(tmp_path / "case.toml"))
-    assert 1.3 < arc.sigma < 2.0 and "jitter" in arc.sigma_warning
+    white, tau, rms_rate, lr = jitter_estimate(arc)
+    assert arc.sigma == load_case(tmp_path / "case.toml").sigma and abs(white / arc.sigma - 1.0) < 0.15
+    if jitter_s == 0.0:
+        assert (tau * rms_rate) ** 2 < JITTER_SHARE * white ** 2 and lr < 0.5 * JITTER_LR
+        assert arc.weight is None and arc.jitter_s is None and arc.sigma_warning is None
+        return
+    assert abs(tau / jitter_s - 1.0) < 0.2 and arc.jitter_s == tau and lr > 5 * JITTER_LR
+    rates = reading_rates(arc)
+    ok = np.isfinite(rates)
+    np.testing.assert_allclose(arc.weight[ok], arc.sigma / np.sqrt(arc.sigma ** 2 + (tau * rates[ok]) ** 2))
+    assert arc.weight.max() <= 1.0 and arc.weight.min() < 0.5
+    assert "ms of timing jitter" in arc.sigma_warning and "the case's sigma 1 kept" in arc.sigma_warning
+    half = arc.slice(0.0, 450.0)                 # a window's arc carries its readings' weights
+    np.testing.assert_array_equal(half.weight, arc.weight[arc.t_s <= 450.0])
+
+
+def test_the_rate_of_each_reading_is_the_slope_of_its_local_cubic():
+    """`reading_rates`: exact for a cubic in time on each axis, NaN within the half-window of an end or a gap."""
+    from smoother.arc import RATE_HALF_WINDOW, Arc, reading_rates
+
+    t = np.arange(300.0)
+    t = t[(t < 100) | (t >= 160)]                             # a 60-s gap
+    axis = np.arange(len(t)) % 3
+    c = np.array([[2.0, -0.3, 1e-3, -2e-6], [-5.0, 0.2, -4e-4, 1e-6], [1.0, 0.05, 2e-4, 3e-7]])
+    y = np.array([c[a] @ [1.0, tt, tt * tt, tt ** 3] for tt, a in zip(t, axis)])
+    slope = np.array([c[a] @ [0.0, 1.0, 2 * tt, 3 * tt * tt] for tt, a in zip(t, axis)])
+    arc = Arc(epoch0=np.datetime64("2024-01-01T00:00:00"), t_s=t, axis=axis, y=y, b_gcrf_nT=np.zeros((len(t), 3)),
+              r_gcrf_km=np.zeros((len(t), 3)), env_at=None)
+    r = reading_rates(arc)
+    ok = np.isfinite(r)
+    np.testing.assert_allclose(r[ok], slope[ok], rtol=1e-7, atol=1e-9)
+    for a in range(3):
+        idx = np.flatnonzero(axis == a)
+        assert np.all(np.isnan(r[idx[:RATE_HALF_WINDOW]])) and np.all(np.isnan(r[idx[-RATE_HALF_WINDOW:]]))
+    near_gap = (t > 100 - 3 * RATE_HALF_WINDOW) & (t < 160 + 3 * RATE_HALF_WINDOW - 3)
+    assert np.all(np.isnan(r[near_gap])) and ok.sum() > 180
 
 
 @pytest.mark.parametrize("omega, rate", [([0.3, 0.2, 1.5], 1.54), ([6.0, -4.0, 9.0], 12.4),

@@ -223,17 +223,19 @@ def test_methods_run_with_the_blas_libraries_on_one_thread(monkeypatch):
         return types.SimpleNamespace(t_s=[], stats={})
 
     monkeypatch.setattr(pipeline, "_estimate", fake_estimate)
+    import scipy.linalg  # noqa: F401  (scipy's own BLAS, loaded by the call when this test runs alone)
     before = blas_threads()
-    pipeline.estimate(None, types.SimpleNamespace(sigma_warning=None), "smoother")
+    pipeline.estimate(None, types.SimpleNamespace(sigma_warning=None, weight=None), "smoother")
     assert seen["during"], "numpy's BLAS was not found by threadpoolctl"
     assert all(n == pipeline.BLAS_THREADS for n in seen["during"])
     assert blas_threads() == before                  # restored afterwards
 
 
-def test_check_and_run_say_when_the_readings_contradict_the_stated_sigma(tmp_path, capsys):
+def test_check_and_run_say_when_the_readings_show_timing_jitter(tmp_path, capsys):
     """A 15-min arc stamped with 100 ms of timing jitter (its readings scatter 1.6 counts, the case says 1): the
-    smoother rejected the right answer after 13 min of re-seeding (robust chi2/n 3.02); weighted by the
-    readings' scatter, it is accepted, within 0.4 deg of the truth, in seconds, and says why."""
+    smoother rejected the right answer after 13 min of re-seeding (robust chi2/n 3.02); weighted by each
+    reading's own noise (`arc.with_jitter`), the case's sigma kept, it is accepted, within 0.4 deg of the
+    truth, in seconds, and says why."""
     import json
 
     import numpy as np
@@ -250,12 +252,13 @@ def test_check_and_run_say_when_the_readings_contradict_the_stated_sigma(tmp_pat
     out, err = capsys.readouterr()
     assert "sigma      1 sensor units (given); the readings' scatter 1.6" in out
     assert abs(float(out.split("rotation   ~")[1].split()[0]) / 1.54 - 1.0) < 0.12      # |ω| 1.54 deg/s
-    assert err.count("\n") == 1 and "the readings scatter 1.60x the case's sigma" in err
+    assert err.count("\n") == 1 and "ms of timing jitter" in err and "the case's sigma 1 kept" in err
     assert cli.main(["run", str(case), "--out", str(tmp_path / "out")]) == 0
-    assert "the readings scatter 1.60x the case's sigma" in capsys.readouterr().err
+    assert "ms of timing jitter" in capsys.readouterr().err
     params = json.loads((tmp_path / "out" / "params.json").read_text())
-    assert any("jitter" in w for w in params["stats"]["warnings"]) and 1.5 < params["sigma_meas"] < 1.7
-    assert "the case's was below them" in params["stats"]["sigma_meas_source"]
+    assert any("jitter" in w for w in params["stats"]["warnings"]) and params["sigma_meas"] == 1.0
+    assert params["stats"]["sigma_meas_source"] == "case"
+    assert abs(params["stats"]["timing_jitter_s"] / 0.1 - 1.0) < 0.2
     est = read_attitude_csv(tmp_path / "out" / "attitude.csv")
     truth = read_truth(tmp_path / "case" / "truth.csv", epoch0=est.epoch0)
     assert np.sqrt(np.mean(attitude_errors_deg(est, truth) ** 2)) < 0.4

@@ -8,6 +8,8 @@ choice) are tested for picking the right member where the right member is known.
 
 from __future__ import annotations
 
+import dataclasses
+
 from types import SimpleNamespace
 
 import numpy as np
@@ -323,6 +325,27 @@ def test_the_chunked_filter_is_the_step_by_step_bank_across_a_gap_with_faces_and
     assert np.allclose(one.Phi, bank.Phi, rtol=1e-8, atol=1e-12)
     assert np.array_equal(one.used, bank.used)
 
+
+
+def test_each_readings_weight_is_its_measurement_variance_in_both_filters(clean_run):
+    """A reading weighted w (its own noise sigma / w, timing jitter: `arc.with_jitter`) enters the chunked filter
+    and the bank with R = (sigma / w)²: the two agree, and the first innovation's variance is the unweighted
+    one's plus sigma² (1/w² - 1) (its prediction is the start's, the same in both)."""
+    sim, arc, _, _ = clean_run
+    s = EkfSettings()
+    model = filter_model(s, "walk")
+    grid = step_grid(arc, s.max_step_s)
+    x0, P0 = model.extend(np.concatenate([sim.q[0], sim.omega_body_rad_s[0], np.zeros(3), sim.bias_nT[0]]),
+                          np.diag(np.repeat([0.05 ** 2, 1e-6, 1e-4, 100.0 ** 2], 3)))
+    weighted = dataclasses.replace(arc, weight=np.random.default_rng(5).uniform(0.3, 1.0, arc.n))
+    plain = filter_forward(arc, INERTIA, model, K_TRUE, x0, P0, arc.sigma, grid, 0, 300)
+    one = filter_forward(weighted, INERTIA, model, K_TRUE, x0, P0, arc.sigma, grid, 0, 300)
+    bank = filter_bank(weighted, INERTIA, model, K_TRUE, x0[None], P0[None], arc.sigma, grid, 300)[0]
+    assert np.allclose(one.x_filt, bank.x_filt, atol=1e-9)
+    assert np.allclose(one.P_filt, bank.P_filt, rtol=1e-8, atol=1e-14)
+    assert one.innovation_var[0] - plain.innovation_var[0] == pytest.approx(
+        arc.sigma ** 2 * (1.0 / weighted.weight[0] ** 2 - 1.0), rel=1e-9)
+    assert np.max(np.abs(one.x_filt[-1] - plain.x_filt[-1])) > 1e-6
 
 def test_a_continued_history_is_the_uninterrupted_one(clean_run):
     sim, arc, _, _ = clean_run

@@ -134,6 +134,12 @@ def test_cost_at_truth_equals_independent_residual_sum(short_case):
     has = layout.reading >= 0
     order = np.argsort(layout.reading[has])
     assert np.max(np.abs(e_raw.reshape(layout.M, layout.S)[has][order] - (arc.y - y_model))) < 1e-3
+    # each reading weighted by its own noise (timing jitter, `arc.with_jitter`): the same sum, term by term weighted
+    weight = np.random.default_rng(3).uniform(0.2, 1.0, arc.n)
+    p_w = nlp._parameters(prob, dataclasses.replace(arc, weight=weight), layout, model, settings, 1.0, init.k,
+                          nlp.Prior())
+    E_w = np.array(prob.residual_fn(w, p_w)[1]).ravel()
+    assert np.sum(E_w ** 2) == pytest.approx(np.sum((weight * (arc.y - y_model)) ** 2), rel=1e-5)
 
 
 @pytest.mark.parametrize("knotted, panels, field, lifted",
