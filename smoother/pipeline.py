@@ -145,7 +145,9 @@ def _estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, r
         from .smoother import smooth
 
         w = s["windows"]
-        if arc.duration_s > w.length_s + w.overlap_s:
+        # longer than a window, or broken by a gap longer than the dynamics bridge: the windowed path,
+        # whose segments start again from the search after such a gap (`windows.segments`)
+        if arc.duration_s > w.length_s + w.overlap_s or (arc.n > 1 and np.max(np.diff(arc.t_s)) > w.max_gap_s):
             from .windows import smooth_windows
 
             return smooth_windows(arc, inertia, s["smoother"], s["seed"], w, progress=progress,
