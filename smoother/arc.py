@@ -82,6 +82,14 @@ NOISE_DIFFERENCE_ORDERS = (4, 6, 8)
 NOISE_GAP_FACTOR = 1.5
 
 
+def _gap_free_runs(t: np.ndarray, steps: int) -> np.ndarray:
+    """For each run of ``steps`` consecutive steps between one axis' readings ``t``: whether none of them is a
+    gap (a step longer than `NOISE_GAP_FACTOR` times the axis' median spacing)."""
+    dt = np.diff(t)
+    short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
+    return np.all(np.lib.stride_tricks.sliding_window_view(short, steps), axis=1)
+
+
 def _divided_differences(t: np.ndarray, y: np.ndarray, order: int) -> np.ndarray:
     """Every run of ``order + 1`` consecutive readings' divided difference, scaled to unit noise gain.
 
@@ -120,13 +128,10 @@ def noise_estimates(arc: Arc) -> dict[int, float]:
         t, y = arc.t_s[sel], arc.y[sel]
         if len(y) < min(NOISE_DIFFERENCE_ORDERS) + 6:
             continue
-        dt = np.diff(t)
-        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
         for order in NOISE_DIFFERENCE_ORDERS:
             if len(y) < order + 6:
                 continue
-            d = _divided_differences(t, y, order)[
-                np.all(np.lib.stride_tricks.sliding_window_view(short, order), axis=1)]
+            d = _divided_differences(t, y, order)[_gap_free_runs(t, order)]
             if len(d) >= 5:
                 sig[order].append(1.4826 * np.median(np.abs(d)))
     return {order: float(np.sqrt(np.mean(np.square(s)))) for order, s in sig.items() if s}
@@ -182,9 +187,7 @@ def reading_rates(arc: Arc) -> np.ndarray:
         if len(idx) < 2 * h + 1:
             continue
         t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
-        dt = np.diff(t)
-        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
-        ok = np.all(np.lib.stride_tricks.sliding_window_view(short, 2 * h), axis=1)
+        ok = _gap_free_runs(t, 2 * h)
         T = np.lib.stride_tricks.sliding_window_view(t, 2 * h + 1)
         Y = np.lib.stride_tricks.sliding_window_view(y, 2 * h + 1)
         scale = np.maximum(T[:, -1] - T[:, 0], 1e-9)[:, None]
@@ -221,10 +224,8 @@ def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
         if len(idx) < JITTER_ORDER + 6:
             continue
         t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
-        dt = np.diff(t)
-        short = dt <= NOISE_GAP_FACTOR * np.median(dt) + 1e-9
         d = _divided_differences(t, y, JITTER_ORDER)
-        ok = np.all(np.lib.stride_tricks.sliding_window_view(short, JITTER_ORDER), axis=1)
+        ok = _gap_free_runs(t, JITTER_ORDER)
         r = rates[idx[JITTER_ORDER // 2:len(idx) - JITTER_ORDER // 2]]
         ok &= np.isfinite(r)
         D.append(d[ok])
