@@ -461,8 +461,7 @@ def test_the_arrival_cost_carries_the_dipoles_rate_of_the_panels_models_integrat
 def test_an_arc_shorter_than_a_window_with_a_gap_the_dynamics_do_not_bridge_starts_a_fresh_segment(arc_20min):
     """A gap longer than ``[windows] max_gap_s`` starts a fresh segment from the search whatever the arc's
     length: a 20-min arc with a 400-s gap at max_gap_s = 300 s (shorter than a window) is run as two segments,
-    not bridged by one batch solve (a held-out 1-h arc at 2.63 deg/s whose 390-s gap the single solve could not
-    bridge was rejected after 46 min; in two segments accepted, docs/design/windows.md)."""
+    not bridged by one batch solve, as a long arc's segments are (docs/design/windows.md)."""
     import types
 
     from smoother import pipeline
