@@ -163,12 +163,30 @@ RATE_HALF_WINDOW = 4
 JITTER_ORDER = 6
 JITTER_BINS = 10
 #: Timing jitter is weighted for when the variance it adds at the readings' RMS rate is at least this share
-#: of the white noise's: 0 to 0.018 where there is none (the shipped cases, a holdout-defects draw simulated
-#: without it), 3.2 with 0.16 s of it on that draw (docs/design/smoother.md).
-JITTER_SHARE = 0.1
-#: ... and its likelihood ratio against no jitter at least this (a 15-min arc without jitter: 0.077 of share;
-#: the ratio's 99.9 % point for one degree of freedom is 10.8, and the overlapping differences inflate it).
-JITTER_LR = 30.0
+#: of the white noise's and the likelihood ratio against no jitter at least `JITTER_LR`.  Measured without
+#: jitter on 104 draws of five sweeps (varied-missions, holdout, holdout-slow, varied-6u12u,
+#: global-convergence) and the shipped cases: share at most 0.144, ratio at most 34 (the same draw: a 1U at
+#: 0.5 counts, rounded, whose quantisation shows a little); with it: 0.05 s at 1.5 deg/s share ~1 and ratio
+#: 131, the held-out draws at 0.16-0.18 s shares 1.2-51 and ratios 260-7200 (docs/design/smoother.md).
+JITTER_SHARE = 0.25
+JITTER_LR = 50.0
+
+
+def _axis_rates(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """One axis' readings' local rates (`reading_rates`), NaN within the half-window of an end or a gap."""
+    h = RATE_HALF_WINDOW
+    out = np.full(len(t), np.nan)
+    if len(t) < 2 * h + 1:
+        return out
+    ok = _gap_free_runs(t, 2 * h)
+    T = np.lib.stride_tricks.sliding_window_view(t, 2 * h + 1)
+    Y = np.lib.stride_tricks.sliding_window_view(np.asarray(y, float), 2 * h + 1)
+    scale = np.maximum(T[:, -1] - T[:, 0], 1e-9)[:, None]
+    u = (T - T[:, h:h + 1]) / scale                             # the centre at 0, the window within [-1, 1]
+    V = np.stack([np.ones_like(u), u, u * u, u ** 3], axis=2)
+    coef = np.linalg.solve(np.einsum("wki,wkj->wij", V, V), np.einsum("wki,wk->wi", V, Y)[..., None])[..., 0]
+    out[h:len(t) - h][ok] = (coef[:, 1] / scale[:, 0])[ok]
+    return out
 
 
 def reading_rates(arc: Arc) -> np.ndarray:
@@ -180,22 +198,10 @@ def reading_rates(arc: Arc) -> np.ndarray:
     spacing) or the arc's end.  At the reference cadence (3 s between an
     axis' readings) the window spans 24 s: 36 deg of rotation at 1.5 deg/s.
     """
-    h = RATE_HALF_WINDOW
     out = np.full(arc.n, np.nan)
     for a in range(3):
         idx = np.flatnonzero(arc.axis == a)
-        if len(idx) < 2 * h + 1:
-            continue
-        t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
-        ok = _gap_free_runs(t, 2 * h)
-        T = np.lib.stride_tricks.sliding_window_view(t, 2 * h + 1)
-        Y = np.lib.stride_tricks.sliding_window_view(y, 2 * h + 1)
-        scale = np.maximum(T[:, -1] - T[:, 0], 1e-9)[:, None]
-        u = (T - T[:, h:h + 1]) / scale                         # the centre at 0, the window within [-1, 1]
-        V = np.stack([np.ones_like(u), u, u * u, u ** 3], axis=2)
-        coef = np.linalg.solve(np.einsum("wki,wkj->wij", V, V), np.einsum("wki,wk->wi", V, Y)[..., None])[..., 0]
-        slope = coef[:, 1] / scale[:, 0]
-        out[idx[h:len(idx) - h][ok]] = slope[ok]
+        out[idx] = _axis_rates(arc.t_s[idx], arc.y[idx])
     return out
 
 
@@ -206,8 +212,9 @@ def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
     rate, so jitter of RMS τ adds τ² ẏ² to the variance of a reading
     changing at ẏ.  The readings' `JITTER_ORDER` divided differences (which
     keep white noise at its variance and cancel the smooth signal,
-    `_divided_differences`) are binned by the rate at their centre
-    (`reading_rates`, `JITTER_BINS` bins of equal count), each bin's variance
+    `_divided_differences`), the outliers left out (`calibration.clean_axis`),
+    are binned by the rate at their centre (`reading_rates`, `JITTER_BINS`
+    bins of equal count), each bin's variance
     read robustly (median absolute deviation: outliers do not count), and
     v = σ² + τ² ẏ² fitted to the bins (non-negative least squares); then
     σ and τ by the Gaussian likelihood of the differences within 5 sigma of
@@ -217,16 +224,21 @@ def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
     """
     from scipy.optimize import minimize, nnls
 
-    rates = reading_rates(arc)
+    from .calibration import clean_axis
+
+    scatter = noise_sigma_from_data(arc)
     D, R = [], []
     for a in range(3):
         idx = np.flatnonzero(arc.axis == a)
+        # without the outliers: one lifts both the differences and its neighbours' rates, which reads as jitter
+        # (0.11-0.16 s on slow rotators simulated without any)
+        idx = idx[clean_axis(arc.t_s[idx], np.asarray(arc.y[idx], float), scatter)]
         if len(idx) < JITTER_ORDER + 6:
             continue
         t, y = arc.t_s[idx], np.asarray(arc.y[idx], float)
         d = _divided_differences(t, y, JITTER_ORDER)
         ok = _gap_free_runs(t, JITTER_ORDER)
-        r = rates[idx[JITTER_ORDER // 2:len(idx) - JITTER_ORDER // 2]]
+        r = _axis_rates(t, y)[JITTER_ORDER // 2:len(idx) - JITTER_ORDER // 2]
         ok &= np.isfinite(r)
         D.append(d[ok])
         R.append(r[ok])

@@ -102,7 +102,7 @@ def test_timing_jitter_is_estimated_from_the_readings_and_each_reading_weighted_
         assert (tau * rms_rate) ** 2 < JITTER_SHARE * white ** 2 and lr < 0.5 * JITTER_LR
         assert arc.weight is None and arc.jitter_s is None and arc.sigma_warning is None
         return
-    assert abs(tau / jitter_s - 1.0) < 0.2 and arc.jitter_s == tau and lr > 5 * JITTER_LR
+    assert abs(tau / jitter_s - 1.0) < 0.2 and arc.jitter_s == tau and lr > 2 * JITTER_LR
     rates = reading_rates(arc)
     ok = np.isfinite(rates)
     np.testing.assert_allclose(arc.weight[ok], arc.sigma / np.sqrt(arc.sigma ** 2 + (tau * rates[ok]) ** 2))
