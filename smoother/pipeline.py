@@ -145,9 +145,11 @@ def _estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, r
         from .smoother import smooth
 
         w = s["windows"]
-        # longer than a window, or broken by a gap longer than the dynamics bridge: the windowed path,
-        # whose segments start again from the search after such a gap (`windows.segments`)
-        if arc.duration_s > w.length_s + w.overlap_s or (arc.n > 1 and np.max(np.diff(arc.t_s)) > w.max_gap_s):
+        # longer than a window: the windowed path.  An arc shorter than a window is one solve whatever its
+        # gaps: on the holdout-defects sweep it bridged gaps of 910 s at 1.1 deg/s and 666 s at 0.97 deg/s
+        # more accurately than two segments from the search (0.39 and 0.38 deg RMS against 0.52 and 0.58,
+        # docs/design/windows.md)
+        if arc.duration_s > w.length_s + w.overlap_s:
             from .windows import smooth_windows
 
             return smooth_windows(arc, inertia, s["smoother"], s["seed"], w, progress=progress,

@@ -456,26 +456,3 @@ def test_the_arrival_cost_carries_the_dipoles_rate_of_the_panels_models_integrat
     da = np.degrees(att.error_angle_rad(last.q, eb.q[idx]))
     sa = np.degrees(np.sqrt(np.trace(eb.cov_att_rad2[idx], axis1=1, axis2=2)))
     assert dm.max() < 0.25 and np.max(da / sa) < 0.07, (dm.max(), np.max(da / sa))
-
-
-def test_an_arc_shorter_than_a_window_with_a_gap_the_dynamics_do_not_bridge_starts_a_fresh_segment(arc_20min):
-    """A gap longer than ``[windows] max_gap_s`` starts a fresh segment from the search whatever the arc's
-    length: a 20-min arc with a 400-s gap at max_gap_s = 300 s (shorter than a window) is run as two segments,
-    not bridged by one batch solve, as a long arc's segments are (docs/design/windows.md)."""
-    import types
-
-    from smoother import pipeline
-    from smoother.evaluate import attitude_errors_deg
-
-    case, arc, truth = arc_20min
-    keep = (arc.t_s < 400.0) | (arc.t_s >= 800.0)
-    gapped = arc.mask(keep)
-    settings = {"windows": WindowSettings(max_gap_s=300.0),
-                "smoother": SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0),
-                "seed": SeedSettings(population=120, generations=40)}
-    est = pipeline._estimate(types.SimpleNamespace(inertia_kg_m2=case.inertia_kg_m2, settings=settings), gapped,
-                             "smoother")
-    assert est.success
-    assert [e["kind"] for e in est.stats["events"]].count("new segment") == 1
-    assert len(est.t_s) == gapped.n
-    assert np.sqrt(np.mean(attitude_errors_deg(est, truth) ** 2)) < 0.2
