@@ -905,6 +905,8 @@ def reading_sigma(arc: Arc) -> tuple[float, str]:
         if arc.sigma_stated is not None:
             return float(arc.sigma), "estimated from the data's 4th-8th differences (the case's was below them)"
         return float(arc.sigma), "case"
+    if arc.sigma_white is not None:
+        return noise_sigma_from_data(arc), "estimated beside the timing jitter from the data's 6th differences"
     return noise_sigma_from_data(arc), "estimated from the data's 4th-8th differences"
 
 

@@ -108,6 +108,14 @@ def test_timing_jitter_is_estimated_from_the_readings_and_each_reading_weighted_
     np.testing.assert_allclose(arc.weight[ok], arc.sigma / np.sqrt(arc.sigma ** 2 + (tau * rates[ok]) ** 2))
     assert arc.weight.max() <= 1.0 and arc.weight.min() < 0.5
     assert "ms of timing jitter" in arc.sigma_warning and "the case's sigma 1 kept" in arc.sigma_warning
+    # a case that gives no sigma: the white noise estimated beside the jitter is the arc's, and said so
+    from smoother.arc import with_jitter
+    from smoother.smoother import reading_sigma
+
+    untold = with_jitter(replace(arc, sigma=None, weight=None, jitter_s=None, sigma_warning=None))
+    assert untold.sigma is None and untold.sigma_white == pytest.approx(white, rel=0.05)
+    assert reading_sigma(untold) == (untold.sigma_white, "estimated beside the timing jitter from the data's 6th "
+                                     "differences")
     half = arc.slice(0.0, 450.0)                 # a window's arc carries its readings' weights
     np.testing.assert_array_equal(half.weight, arc.weight[arc.t_s <= 450.0])
 
