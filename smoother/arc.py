@@ -137,7 +137,7 @@ def noise_estimates(arc: Arc) -> dict[int, float]:
     return {order: float(np.sqrt(np.mean(np.square(s)))) for order, s in sig.items() if s}
 
 
-def noise_sigma_from_data(arc: Arc) -> float:
+def noise_sigma_from_data(arc: Arc, estimates: dict[int, float] | None = None) -> float:
     """Estimate the reading noise (sensor units) from the data's own high-frequency part.
 
     The smallest of `noise_estimates`: each order's estimate is the noise plus
@@ -145,11 +145,11 @@ def noise_sigma_from_data(arc: Arc) -> float:
     3-s spacing; a faster tumble or a sparser cadence leaks into it (8 deg/s:
     2.5 counts for a noise of 1.04, the sixth order 1.09; 12.4 deg/s: 12.5,
     the eighth 1.20; the shipped cases 1.06-1.13 / 1.00-1.09 / 1.01-1.07
-    against 1.04).
+    against 1.04).  ``estimates``: `noise_estimates` of the arc when the caller has them.
     """
     if arc.sigma_white is not None:              # estimated beside the timing jitter (`with_jitter`)
         return float(arc.sigma_white)
-    estimates = noise_estimates(arc)
+    estimates = noise_estimates(arc) if estimates is None else estimates
     if not estimates:
         return float(np.std(np.diff(arc.y)) / np.sqrt(2.0))
     # quantisation alone (integer counts) gives 1/sqrt(12); never claim better than that floor / 2
@@ -205,7 +205,7 @@ def reading_rates(arc: Arc) -> np.ndarray:
     return out
 
 
-def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
+def jitter_estimate(arc: Arc, scatter: float | None = None) -> tuple[float, float, float, float] | None:
     """The readings' white noise and timing jitter: (sigma_white, jitter_s, rms_rate, likelihood ratio), or None.
 
     A reading stamped δ off its true instant is off by δ times its value's
@@ -221,12 +221,13 @@ def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
     that fit, and its ratio against τ = 0 (twice the log-likelihood gained;
     the differences overlap, so it counts each reading several times: a
     pessimistic test).  None with fewer than 20 differences a bin.
+    ``scatter``: the readings' `noise_sigma_from_data` when the caller has it (the outliers' test is in it).
     """
     from scipy.optimize import minimize, nnls
 
     from .calibration import clean_axis
 
-    scatter = noise_sigma_from_data(arc)
+    scatter = noise_sigma_from_data(arc) if scatter is None else scatter
     D, R = [], []
     for a in range(3):
         idx = np.flatnonzero(arc.axis == a)
@@ -267,7 +268,7 @@ def jitter_estimate(arc: Arc) -> tuple[float, float, float, float] | None:
     return float(np.exp(p[0])), float(np.exp(p[1])), float(np.sqrt(np.mean(R ** 2))), float(max(lr, 0.0))
 
 
-def with_jitter(arc: Arc) -> Arc | None:
+def with_jitter(arc: Arc, orders: dict[int, float] | None = None) -> Arc | None:
     """The arc weighted for the timing jitter its readings show, or None when they show too little.
 
     Each reading is weighted by σ / sqrt(σ² + τ² ẏ²) (`reading_rates` gives
@@ -284,12 +285,12 @@ def with_jitter(arc: Arc) -> Arc | None:
     fast-changing readings puts below their RMS: a right fit then fails the
     acceptance test (a held-out draw at 2.8 deg/s with 0.16 s of jitter,
     0.34 deg RMS, rejected at robust chi2/n 2.46; weighted, accepted at 1.21,
-    0.11 deg RMS, docs/design/smoother.md).
+    0.11 deg RMS, docs/design/smoother.md).  ``orders``: the arc's `noise_estimates` when the caller has them.
     """
-    orders = noise_estimates(arc)
+    orders = noise_estimates(arc) if orders is None else orders
     if orders and max(orders.values()) > NOISE_ORDERS_AGREE * min(orders.values()):
         return None                   # the differences hold the signal's leak (a fast tumble), not only noise
-    est = jitter_estimate(arc)
+    est = jitter_estimate(arc, noise_sigma_from_data(arc, orders))
     if est is None:
         return None
     white, tau, rms_rate, lr = est
@@ -348,12 +349,12 @@ def checked_sigma(arc: Arc) -> Arc:
     raises them) it is warned about: the acceptance test then passes fits
     the readings refute and the uncertainties are pessimistic.
     """
-    jittered = with_jitter(arc)
+    est = noise_estimates(arc)
+    jittered = with_jitter(arc, est)
     if jittered is not None:
         return jittered
     if arc.sigma is None:
         return arc
-    est = noise_estimates(arc)
     if len(est) < len(NOISE_DIFFERENCE_ORDERS):
         return arc
     low, high = min(est.values()), max(est.values())
