@@ -74,6 +74,10 @@ class Arc:
         """(N,) each reading's weight: sigma over its own noise (1 without a jitter model)."""
         return np.ones(self.n) if self.weight is None else self.weight
 
+    def weights_at(self, t_s: np.ndarray) -> np.ndarray:
+        """The weights of the readings at the times ``t_s`` (an estimate's: times of this arc's readings)."""
+        return self.weights()[np.clip(np.searchsorted(self.t_s, t_s), 0, max(self.n - 1, 0))]
+
 
 #: Orders of the differences `noise_sigma_from_data` takes, the smallest estimate kept.
 NOISE_DIFFERENCE_ORDERS = (4, 6, 8)

@@ -125,7 +125,7 @@ def estimate(case, arc: Arc, method: str, progress=None, checkpoint_dir=None, re
     if arc.sigma_warning:
         est.stats.setdefault("warnings", []).insert(0, arc.sigma_warning)
     if arc.weight is not None and len(est.t_s):
-        est.reading_weight = arc.weight[np.clip(np.searchsorted(arc.t_s, est.t_s), 0, arc.n - 1)]
+        est.reading_weight = arc.weights_at(est.t_s)
         est.stats["timing_jitter_s"] = arc.jitter_s
     if len(est.t_s):
         obs = assess(est, arc)

@@ -766,7 +766,8 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
                                  "max": float(np.max(chi2)) if chi2 else None,
                                  "above_95": int(np.sum(np.asarray(chi2) > CHI2_3_95))},
         "sigma_meas_source": sigma_source, "n_readings": int(len(t)),
-        "chi2_robust": float(np.mean(np.minimum((res / sigma) ** 2, 25.0))),
+        # of the weighted residuals, as each window's acceptance test reads them (`nlp.robust_chi2`)
+        "chi2_robust": nlp.robust_chi2(res * arc.weights_at(t), sigma),
         "iterations": int(sum(r["iterations"] for r in records)),
         "wall_s": time.perf_counter() - t_all, "resumed_windows": n_resumed,
         "seed": {"wall_s": float(sum(r.get("seed_s", 0.0) for r in records)),

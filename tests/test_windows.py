@@ -456,3 +456,23 @@ def test_the_arrival_cost_carries_the_dipoles_rate_of_the_panels_models_integrat
     da = np.degrees(att.error_angle_rad(last.q, eb.q[idx]))
     sa = np.degrees(np.sqrt(np.trace(eb.cov_att_rad2[idx], axis1=1, axis2=2)))
     assert dm.max() < 0.25 and np.max(da / sa) < 0.07, (dm.max(), np.max(da / sa))
+
+
+def test_a_windowed_runs_chi_square_weighs_jittered_readings_as_its_windows_do(tmp_path):
+    """On readings weighted for their timing jitter (`arc.with_jitter`) the stitched run's robust chi2/n is
+    that of the weighted residuals, as each window's acceptance test reads them, not of the raw ones (which
+    jitter lifts: the estimate's residuals are the readings' own)."""
+    from smoother.case import load_case as load
+    from smoother.simulator import simulate, write_case
+    from test_ekf import CLEAN
+
+    write_case(simulate(CLEAN.replace(run={"duration_s": 1200.0}, sensor={"jitter_s": 0.1})), tmp_path)
+    case = load(tmp_path / "case.toml")
+    arc = build_arc(case)
+    assert arc.weight is not None
+    est = wn.smooth_windows(arc, dyn.Inertia(case.inertia_kg_m2),
+                            SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0),
+                            SeedSettings(population=120, generations=40), WindowSettings(length_s=600.0, overlap_s=300.0))
+    weighted = nlp.robust_chi2(est.residual * arc.weights_at(est.t_s), est.sigma_meas)
+    assert est.stats["chi2_robust"] == weighted < 1.3
+    assert nlp.robust_chi2(est.residual, est.sigma_meas) > 1.5 * weighted
