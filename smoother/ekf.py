@@ -586,9 +586,10 @@ def filter_forward(arc: Arc, inertia: dyn.Inertia, model: FilterModel, k: float,
         args[0][:, 0] = x0
         args[1][:] = P0
         args[2][:] = 0.0
-        for v, c in zip(args[14:], (k, None, var_tau, None, var_f, gate2, model.field_tau_s)):
-            if v is not args[15]:                             # R: per step, below
-                v[:] = np.asarray(d_rate, float)[:, None] if c is None else float(c)
+        # the step function's constant inputs (R, input 15, is per step: set with each chunk below)
+        for i, c in ((14, k), (16, var_tau), (18, var_f), (19, gate2), (20, model.field_tau_s)):
+            args[i][:] = float(c)
+        args[17][:] = np.asarray(d_rate, float)[:, None]
         xs_f, Ps_f, xs_p, Ps_p, phis, nus, Ss, d2s, uses = [], [], [], [], [], [], [], [], []
         n_steps = len(steps)
 
