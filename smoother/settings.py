@@ -80,6 +80,11 @@ class SmootherSettings:
                                  "larger field than the prior's), re-solve once with the level raised to it (at "
                                  "most 3x; a windowed run keeps it for every window): accuracy and honest sigma on "
                                  "fast rotators under a disturbed field (docs/design/smoother.md, windows.md)")
+    adapt_torque: bool = _f(True, "after the answer (a windowed run's: its first window), re-solve it with the "
+                            "process torque's density raised by sqrt(10), 10 and 10^1.5 in turn, each kept while "
+                            "the readings' Laplace evidence rises by at least 10 (a windowed run keeps the density "
+                            "for every window): accuracy and honest sigma under a disturbance torque larger than "
+                            "sigma_torque_Nm holds (docs/design/smoother.md)")
     rigid_check: bool = _f(True, "after the solve, refit with the rigid model (constant bias, no process torque, "
                            "dipole knots every rigid_dipole_knot_s) and keep it when its robust chi2/n is "
                            "consistent with white noise (within 4 sqrt(2/n) of 1) and Akaike's criterion (robust "

@@ -1025,21 +1025,106 @@ def adapt_field_error(found: Found, settings: SmootherSettings, sigma: float) ->
     warning = field_level_warning(record)
     if warning is not None:
         stats["warnings"] = list(stats.get("warnings", [])) + [warning]
-    if alt is not None:
-        # the re-solve is the answer: its iterations and fit are the run's (its time is added above)
-        alt_chi2 = record["chi2_robust"]
-        stats.update(chi2_robust=alt_chi2, chi2_per_reading=alt.chi2, iterations=alt.iterations)
-        return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
-    return dataclasses.replace(found, stats=stats)
+    return _adopted(found, alt, record.get("chi2_robust"), stats)
+
+
+def _adopted(found: Found, alt: Solution | None, alt_chi2: float | None, stats: dict) -> Found:
+    """``found`` with ``stats``, and with ``alt`` (robust chi2/n ``alt_chi2``) as its answer where a re-solve
+    at a raised level is kept: its iterations and fit are then the run's (its time is in ``stats`` already)."""
+    if alt is None:
+        return dataclasses.replace(found, stats=stats)
+    stats = dict(stats, chi2_robust=alt_chi2, chi2_per_reading=alt.chi2, iterations=alt.iterations)
+    return dataclasses.replace(found, solution=alt, chi2_robust=alt_chi2, stats=stats)
+
+
+#: The process torque's density is raised (`adapt_torque_level`) by these factors of the case's in turn, each
+#: kept while the answer's Laplace evidence (`log_evidence`) rises by at least `TORQUE_EVIDENCE_MIN`.
+TORQUE_FACTORS = (10 ** 0.5, 10.0, 10 ** 1.5)
+
+
+#: A raised torque density is kept when it raises the log evidence by this much: a Bayes factor of e^10.
+#: Measured gains (docs/design/smoother.md): +54 to +113 where the true torque was 4-12x the prior's density,
+#: -25 to -49 where it was below it (the evidence then prefers the case's level or a lower one).
+TORQUE_EVIDENCE_MIN = 10.0
+
+
+def log_evidence(sol: Solution) -> float:
+    """The Laplace approximation of log p(readings | the priors' levels), up to a constant they do not change:
+    -cost - log det(N)/2, N the Gauss-Newton information in the free unknowns (`nlp.linearisation`: the
+    first state, k, offsets, dipole, torques, ... with the nodes eliminated by the dynamics).  Every prior is on
+    unknowns scaled by their sigma (a torque is ``prior_tau`` times a unit unknown), so a level changes the
+    cost and N and not the priors' own normalisation.  -inf where N is not positive definite."""
+    sign, logdet = np.linalg.slogdet(linearisation(sol)["N"])
+    return float(-sol.cost - 0.5 * logdet) if sign > 0 else -np.inf
+
+
+def adapts_torque_level(sol: Solution, settings: SmootherSettings, accepted: bool) -> bool:
+    """Whether an answer's torque density is adapted: accepted, the setting on, and a process torque in it."""
+    return bool(accepted and settings.adapt_torque and sol.model.torque)
+
+
+def raise_torque_level(sol: Solution, settings: SmootherSettings, sigma: float) -> tuple:
+    """The process torque's density raised while the readings' evidence says so, from an accepted answer.
+
+    Returns (the re-solved answer, or None where the density stays; the record, whose ``raised_to_Nm`` is the
+    new density when the answer is re-solved; the event line, or None).  `adapt_torque_level` has the reasoning.
+    """
+    t0 = time.perf_counter()
+    level0 = settings.sigma_torque_Nm
+    best, best_f = sol, 1.0
+    best_ev = ev0 = log_evidence(sol)
+    tried = []
+    for f in TORQUE_FACTORS:
+        alt = resolve_with_priors(best, {"prior_tau": f / best_f}, sigma)
+        chi2 = alt.chi2_robust(sigma)
+        fits = bool(alt.success and np.all(np.isfinite(alt.w_opt)) and chi2 <= settings.chi2_accept)
+        ev = log_evidence(alt) if fits else -np.inf
+        tried.append({"density_Nm": f * level0, "status": alt.status, "iterations": alt.iterations,
+                      "chi2_robust": chi2, "log_evidence_gain": ev - ev0})
+        if ev < best_ev + TORQUE_EVIDENCE_MIN:
+            break
+        best, best_f, best_ev = alt, f, ev
+    record = {"density_Nm": level0, "tried": tried, "solve_s": time.perf_counter() - t0}
+    if best is sol:
+        return None, record, None
+    record.update(raised_to_Nm=best_f * level0, chi2_robust=best.chi2_robust(sigma), iterations=best.iterations)
+    return best, record, (f"process torque's density raised from {level0:g} to {best_f * level0:.3g} N m/sqrt(Hz) "
+                          f"(the readings' Laplace evidence up by {best_ev - ev0:.3g}), re-solved: robust chi2/n "
+                          f"{record['chi2_robust']:.4g}")
+
+
+def adapt_torque_level(found: Found, settings: SmootherSettings, sigma: float) -> Found:
+    """Raise the process torque's density where the readings' evidence asks for more.
+
+    The case's density (``sigma_torque_Nm``, 2e-7 N m/sqrt(Hz)) holds a ~1e-8 N m disturbance; a torque several
+    times larger (a lower orbit, a larger area or lever arm, a solar maximum) makes the answer wrong by more
+    than its sigma says (flare-like 1-h arcs under a true 1e-7 N m torque: 1.1-2.1 deg RMS at NEES 11-20).
+    One EM step does not see it (the step's factor 1.16-1.18 there, 0.98-1.0 below: a constant torque per
+    shooting interval is barely resolved, so its posterior stays near its prior), but the evidence does: the
+    arc re-solved from the answer at the density raised by each of `TORQUE_FACTORS` in turn, each kept while
+    its Laplace evidence (`log_evidence`) rises by `TORQUE_EVIDENCE_MIN` and it fits within ``chi2_accept``.
+    Raised only: on right answers under a smaller torque the evidence prefers a lower density still, and a
+    lower one costs accuracy (the flare case 0.268 -> 0.352 deg at 0.3x).  docs/design/smoother.md has the
+    measurements.  Windows do the same on their first window and keep the density for the rest
+    (`windows.adapt_window_torque_level`).
+    """
+    if not adapts_torque_level(found.solution, settings, found.accepted):
+        return found
+    alt, record, event = raise_torque_level(found.solution, settings, sigma)
+    events = list(found.stats.get("events", [])) + ([event] if event else [])
+    stats = dict(found.stats, torque_level=record, events=events,
+                 solve_s=found.stats.get("solve_s", 0.0) + record["solve_s"])
+    return _adopted(found, alt, record.get("chi2_robust"), stats)
 
 
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
-    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_field_error`); ``success`` False when
-    none was accepted."""
+    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_field_error`, `adapt_torque_level`);
+    ``success`` False when none was accepted."""
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
     found = adapt_field_error(found, settings, sigma)
+    found = adapt_torque_level(found, settings, sigma)
     est = finish(found, arc, sigma, correlation_s=settings.residual_correlation_s)
     est.stats["sigma_meas_source"] = source
     est.stats["wall_s"] = time.perf_counter() - t_all

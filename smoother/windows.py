@@ -586,6 +586,29 @@ def adapt_window_field_level(w: Window, sol: nlp.Solution, r: WindowResult, arc:
     return sol, r, settings
 
 
+def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
+                              sigma: float) -> tuple:
+    """The process torque's density of the whole run from its first window, as a single arc raises it
+    (`smoother.adapt_torque_level`): where the first window's evidence asks for more, that window is re-solved
+    at the raised density and every later window keeps it.  Returns the window's (solution, result) and the
+    settings for the rest of the run.
+    """
+    if not sm.adapts_torque_level(sol, settings, r.accepted):
+        return sol, r, settings
+    t0 = time.perf_counter()
+    alt, record, event = sm.raise_torque_level(sol, settings, sigma)
+    r.record["torque_level"] = dict(record, kept=alt is not None)
+    if event is not None:
+        r.record["events"].append({"t_s": w.start_s, "kind": "torque level",
+                                   "detail": event + "; kept for every window"})
+        rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
+                   iterations=r.record["iterations"] + sum(t["iterations"] for t in record["tried"]))
+        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
+        sol, settings = alt, dataclasses.replace(settings, sigma_torque_Nm=record["raised_to_Nm"])
+    r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
+    return sol, r, settings
+
+
 def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float):
     """Resolve ``panels = "auto"`` for every window on the first window's readings.
 
@@ -652,6 +675,10 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     if raised.get("kept"):
         # raised by the run that wrote the checkpoints on its first window (`adapt_window_field_level`)
         settings = dataclasses.replace(settings, field_error_nT=raised["raised_to_nT"])
+    raised = (done[0].record.get("torque_level") or {}) if done else {}
+    if raised.get("kept"):
+        # and its torque density (`adapt_window_torque_level`)
+        settings = dataclasses.replace(settings, sigma_torque_Nm=raised["raised_to_Nm"])
     bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
@@ -718,6 +745,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                               ahead=windows[n + 1] if follows else None)
         if w is windows[0]:
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
+            sol, r, settings = adapt_window_torque_level(w, sol, r, arc, settings, sigma)
             if auto:
                 r.record["process_model"] = {"panels": settings.panels, "choice": panels_choice}
         first_found = None
@@ -737,6 +765,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                   sigma_source, t_all, len(done))
     est.stats["panels"] = settings.panels
     est.stats["panels_choice"] = panels_choice
+    if records and "torque_level" in records[0]:
+        est.stats["torque_level"] = records[0]["torque_level"]
     if records and "field_error_level" in records[0]:
         est.stats["field_error_level"] = records[0]["field_error_level"]
         warning = sm.field_level_warning(records[0]["field_error_level"])

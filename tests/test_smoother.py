@@ -577,3 +577,69 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
     # off: untouched
     found = sm.Found(solution=sol, chi2_robust=1.0, accepted=True, stats={"events": []})
     assert sm.adapt_field_error(found, dataclasses.replace(settings, adapt_field_error=False), 1.0) is found
+
+
+def _torque_solution(short_case):
+    case, arc, truth = short_case
+    sub = arc.slice(0.0, 300.0)
+    settings = SmootherSettings(dipole="constant", bias="constant", panels="off", field_error_nT=0.0)
+    layout = _layout(sub, truth, settings)
+    model = nlp.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
+    sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
+                    1.0, layout=layout)
+    assert sol.success and model.torque
+    return sub, settings, sol
+
+
+def test_the_log_evidence_is_the_laplace_approximation_of_the_constrained_fit(short_case):
+    """`log_evidence` = -cost - log det(N)/2 with N the information in the free unknowns.  Checked against the
+    dense KKT matrix K = [[JᵀJ, Gᵀ], [G, 0]] without the null-space code: |det K| = det(G_d)² det(N), G_d the
+    constraints' columns of the dependent unknowns (the nodes after the first and the first quaternion's
+    largest component)."""
+    _, _, sol = _torque_solution(short_case)
+    prob = sol.problem
+    J, G, _ = (m.toarray() for m in prob.linear_jacobians(sol.w_opt, sol.p_val))
+    m = G.shape[0]
+    K = np.block([[J.T @ J, G.T], [G, np.zeros((m, m))]])
+    ix = prob.index["X"]
+    dep = np.r_[ix.start + int(np.argmax(np.abs(sol.w_opt[ix.start:ix.start + 4]))), np.arange(ix.start + 7, ix.stop)]
+    logdet_n = np.linalg.slogdet(K)[1] - 2.0 * np.linalg.slogdet(G[:, dep])[1]
+    _, E = prob.residual_fn(sol.w_opt, sol.p_val)
+    expected = -0.5 * float(np.sum(np.square(np.asarray(E)))) - 0.5 * logdet_n
+    assert sm.log_evidence(sol) == pytest.approx(expected, abs=1e-6 * abs(logdet_n))
+
+
+def test_the_torque_density_is_raised_while_the_evidence_rises(short_case, monkeypatch):
+    """`adapt_torque_level` re-solves at the density raised by each of TORQUE_FACTORS in turn and keeps each
+    while the log evidence rises by TORQUE_EVIDENCE_MIN; on this arc (no torque in the truth) the real evidence
+    prefers the case's density, so nothing is raised; with an evidence that peaks at 10x, 10x is kept, the
+    re-solve is the answer and the torques' sigma widens; off: untouched."""
+    sub, settings, sol = _torque_solution(short_case)
+    found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True,
+                     stats={"events": [], "iterations": -1, "solve_s": 100.0})
+    out = sm.adapt_torque_level(found, settings, 1.0)
+    rec = out.stats["torque_level"]
+    assert out.solution is sol and "raised_to_Nm" not in rec
+    assert len(rec["tried"]) == 1 and rec["tried"][0]["log_evidence_gain"] < sm.TORQUE_EVIDENCE_MIN
+
+    tau0 = float(sol.p_val[nlp._p_slice(sol.problem, "prior_tau")][0])
+
+    def peaked(s):              # highest at 10x the case's density, 30 per decade on either side
+        return -30.0 * abs(np.log10(float(s.p_val[nlp._p_slice(s.problem, "prior_tau")][0]) / tau0) - 1.0)
+
+    monkeypatch.setattr(sm, "log_evidence", peaked)
+    out = sm.adapt_torque_level(found, settings, 1.0)
+    rec = out.stats["torque_level"]
+    assert [t["density_Nm"] for t in rec["tried"]] == pytest.approx([settings.sigma_torque_Nm * f
+                                                                     for f in sm.TORQUE_FACTORS])
+    assert rec["raised_to_Nm"] == pytest.approx(10.0 * settings.sigma_torque_Nm) and out.solution is not sol
+    assert float(out.solution.p_val[nlp._p_slice(sol.problem, "prior_tau")][0]) == pytest.approx(10.0 * tau0)
+    assert out.stats["iterations"] == out.solution.iterations >= 0
+    assert out.stats["solve_s"] == pytest.approx(100.0 + rec["solve_s"])
+    assert "process torque's density raised from 2e-07 to 2e-06" in out.stats["events"][-1]
+    iT = sol.problem.index["T"]
+    widened = [np.sqrt(np.diag(nlp.covariance(s))[iT]) * float(s.p_val[nlp._p_slice(s.problem, "prior_tau")][0])
+               for s in (sol, out.solution)]
+    assert np.median(widened[1] / widened[0]) > 2.0
+    # off: untouched
+    assert sm.adapt_torque_level(found, dataclasses.replace(settings, adapt_torque=False), 1.0) is found

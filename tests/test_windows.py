@@ -425,6 +425,53 @@ def test_a_windowed_run_raises_the_field_errors_level_on_its_first_window_and_ke
     np.testing.assert_array_equal(again.q, est.q)
 
 
+def test_a_windowed_run_raises_the_torque_density_on_its_first_window_and_keeps_it(arc_20min, tmp_path,
+                                                                                   monkeypatch):
+    """`windows.adapt_window_torque_level`: where the first window's evidence asks for a larger process torque
+    (here made so: an evidence that peaks at 10x the case's density), that window is re-solved at it, every
+    later window keeps it, and a resumed run restores it from the first window's checkpoint."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant", bias="constant", field_error_nT=0.0)
+    seed = SeedSettings(population=120, generations=40)
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    tau0 = settings.sigma_torque_Nm / np.sqrt(settings.shooting_interval_s)
+    evaluated, seen = [], []
+
+    def peaked(sol):
+        evaluated.append(sol)
+        tau = float(sol.p_val[nlp._p_slice(sol.problem, "prior_tau")][0])
+        return -30.0 * abs(np.log10(tau / tau0) - 1.0)
+
+    monkeypatch.setattr(sm, "log_evidence", peaked)
+    solve = wn.solve_window
+
+    def spy(arc_, w, prev, prev_chi2, inertia_, settings_, *args, **kwargs):
+        seen.append(settings_.sigma_torque_Nm)
+        return solve(arc_, w, prev, prev_chi2, inertia_, settings_, *args, **kwargs)
+
+    monkeypatch.setattr(wn, "solve_window", spy)
+    est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck")
+    raised = 10.0 * settings.sigma_torque_Nm
+    assert est.success and est.stats["n_windows_accepted"] == 3
+    assert len(evaluated) == 1 + len(sm.TORQUE_FACTORS)                 # the first window's answer and its tries
+    assert seen == pytest.approx([settings.sigma_torque_Nm, raised, raised])
+    record = est.stats["torque_level"]
+    assert record["kept"] and record["raised_to_Nm"] == pytest.approx(raised)
+    assert any(e["kind"] == "torque level" for e in est.stats["windows"][0]["events"])
+    # the answer looser (10x the torque's freedom on 10-min windows) and its sigma with it
+    idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
+    err = np.degrees(att.error_angle_rad(est.q, truth.q[idx]))
+    sig = np.degrees(np.sqrt(np.trace(est.cov_att_rad2, axis1=1, axis2=2)))
+    assert np.sqrt(np.mean(err ** 2)) < 1.0 and np.median(err / sig) < 2.0
+    sorted((tmp_path / "ck").glob("window-*.npz"))[-1].unlink()
+    seen.clear()
+    again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
+    assert again.stats["resumed_windows"] == 2 and seen == pytest.approx([raised])
+    assert len(evaluated) == 1 + len(sm.TORQUE_FACTORS)
+    np.testing.assert_array_equal(again.q, est.q)
+
+
 def test_the_seams_difference_chi_square_has_three_degrees_of_freedom_when_the_covariances_are_right():
     """Nested estimates: the later knows what the earlier knew (a) and more, the earlier errs by a + b, the later
     by a; their difference b has covariance P_before - P_after, and the statistic is chi-square(3)."""
