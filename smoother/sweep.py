@@ -97,6 +97,9 @@ _TAIL_COLUMNS = (
     "chi2_robust", "weak_fraction",
     # the DE searches made again with wider rate bounds because nothing within them fitted (`seed.search`)
     "seed_widenings",
+    # the process torque's density the answer was solved at, N m/sqrt(Hz): the case's, or raised by the
+    # readings' evidence (`smoother.adapt_torque_level`; a windowed run's from its first window)
+    "torque_density_Nm",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -787,7 +790,16 @@ def _solver_columns(stats: dict) -> dict:
             "reseeds": sum(e.get("kind") == "re-seed" for e in stats.get("events", []) if isinstance(e, dict))
             if windows else None,
             "model": None if windows else _answer_model(stats),
-            "seed_widenings": stats.get("seed", {}).get("widenings")}
+            "seed_widenings": stats.get("seed", {}).get("widenings"),
+            "torque_density_Nm": _torque_density(stats)}
+
+
+def _torque_density(stats: dict) -> float | None:
+    """The process torque's density of an answer whose level was weighed (`smoother.adapt_torque_level`)."""
+    record = stats.get("torque_level")
+    if not record:
+        return None
+    return record.get("raised_to_Nm", record["density_Nm"])
 
 
 def _answer_model(stats: dict) -> str:
