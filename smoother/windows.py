@@ -571,19 +571,29 @@ def adapt_window_field_level(w: Window, sol: nlp.Solution, r: WindowResult, arc:
         return sol, r, settings
     t0 = time.perf_counter()
     alt, record, event = sm.raise_field_level(sol, settings, sigma)
-    r.record["field_error_level"] = dict(record, kept=alt is not None)
-    if event is not None:
-        r.record["events"].append({"t_s": w.start_s, "kind": "field error level",
-                                   "detail": event + ("; kept for every window" if alt is not None else "")})
+    r = _first_window_adapted(w, r, arc, sigma, "field_error_level", "field error level", alt, record, event,
+                              alt.iterations if alt is not None else 0)
     if alt is not None:
-        # the window's work counts the re-solve's iterations too
-        rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
-                   iterations=r.record["iterations"] + alt.iterations)
-        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
         sol, settings = alt, dataclasses.replace(settings, field_error_nT=record["raised_to_nT"])
     # and its time: the EM step, the re-solve and the result from it
     r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
     return sol, r, settings
+
+
+def _first_window_adapted(w: Window, r: WindowResult, arc: Arc, sigma: float, key: str, kind: str,
+                          alt: nlp.Solution | None, record: dict, event: str | None, iterations: int) -> WindowResult:
+    """The first window's result after one of its process levels was weighed: the record under ``key``, the
+    event, and where the re-solve ``alt`` is kept, the window's result from it (its work counting the
+    ``iterations`` of the re-solves too)."""
+    r.record[key] = dict(record, kept=alt is not None)
+    if event is not None:
+        r.record["events"].append({"t_s": w.start_s, "kind": kind,
+                                   "detail": event + ("; kept for every window" if alt is not None else "")})
+    if alt is None:
+        return r
+    rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
+               iterations=r.record["iterations"] + iterations)
+    return _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
 
 
 def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
@@ -597,13 +607,9 @@ def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc
         return sol, r, settings
     t0 = time.perf_counter()
     alt, record, event = sm.raise_torque_level(sol, settings, sigma)
-    r.record["torque_level"] = dict(record, kept=alt is not None)
-    if event is not None:
-        r.record["events"].append({"t_s": w.start_s, "kind": "torque level",
-                                   "detail": event + "; kept for every window"})
-        rec = dict(r.record, status=alt.status, chi2_robust=record["chi2_robust"], chi2=alt.chi2,
-                   iterations=r.record["iterations"] + sum(t["iterations"] for t in record["tried"]))
-        r = _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
+    r = _first_window_adapted(w, r, arc, sigma, "torque_level", "torque level", alt, record, event,
+                              sum(t["iterations"] for t in record["tried"]))
+    if alt is not None:
         sol, settings = alt, dataclasses.replace(settings, sigma_torque_Nm=record["raised_to_Nm"])
     r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
     return sol, r, settings
