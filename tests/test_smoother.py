@@ -523,16 +523,22 @@ def test_a_turned_start_keeps_the_body_field_and_turns_about_it(short_case):
         assert np.array_equal(start.c_knots, c[:1]) and np.array_equal(start.m_knots, m[:1])
 
 
-def _field_solution(short_case, level=30.0):
+def _truth_started_solution(short_case, stop_s: float, **settings):
+    """The short case's first ``stop_s`` with a constant dipole and bias, solved from the truth."""
     case, arc, truth = short_case
-    sub = arc.slice(0.0, 240.0)
-    settings = SmootherSettings(dipole="constant", bias="constant", panels="off", field_error_nT=level,
-                                field_error_knot_s=60.0)
+    sub = arc.slice(0.0, stop_s)
+    settings = SmootherSettings(dipole="constant", bias="constant", panels="off", **settings)
     layout = _layout(sub, truth, settings)
     model = nlp.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
     sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
                     1.0, layout=layout)
-    assert sol.success and model.n_field
+    assert sol.success
+    return sub, settings, sol
+
+
+def _field_solution(short_case, level=30.0):
+    sub, settings, sol = _truth_started_solution(short_case, 240.0, field_error_nT=level, field_error_knot_s=60.0)
+    assert sol.model.n_field
     return sub, settings, sol
 
 
@@ -580,14 +586,8 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
 
 
 def _torque_solution(short_case):
-    case, arc, truth = short_case
-    sub = arc.slice(0.0, 300.0)
-    settings = SmootherSettings(dipole="constant", bias="constant", panels="off", field_error_nT=0.0)
-    layout = _layout(sub, truth, settings)
-    model = nlp.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
-    sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
-                    1.0, layout=layout)
-    assert sol.success and model.torque
+    sub, settings, sol = _truth_started_solution(short_case, 300.0, field_error_nT=0.0)
+    assert sol.model.torque
     return sub, settings, sol
 
 
