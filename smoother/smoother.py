@@ -1043,8 +1043,9 @@ TORQUE_FACTORS = (10 ** 0.5, 10.0, 10 ** 1.5)
 
 
 #: A raised torque density is kept when it raises the log evidence by this much: a Bayes factor of e^10.
-#: Measured gains (docs/design/smoother.md): +54 to +113 where the true torque was 4-12x the prior's density,
-#: -25 to -49 where it was below it (the evidence then prefers the case's level or a lower one).
+#: Measured gains at √10 (docs/design/smoother.md): +55 to +147 where the true torque's low-frequency density
+#: sigma sqrt(2 tau) was 5-12x the prior's (4e-8 to 1e-7 N m over 300 s), -25 to -84 where it was 3.7x or less
+#: (3e-8 N m and below: the evidence then prefers the case's density or a lower one).
 TORQUE_EVIDENCE_MIN = 10.0
 
 
