@@ -677,14 +677,13 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     elif auto:
         settings, panels_choice, first_seed, first_found = _process_model(
             arc.slice(windows[0].start_s, windows[0].stop_s), inertia, settings, seed_settings, sigma)
-    raised = (done[0].record.get("field_error_level") or {}) if done else {}
-    if raised.get("kept"):
-        # raised by the run that wrote the checkpoints on its first window (`adapt_window_field_level`)
-        settings = dataclasses.replace(settings, field_error_nT=raised["raised_to_nT"])
-    raised = (done[0].record.get("torque_level") or {}) if done else {}
-    if raised.get("kept"):
-        # and its torque density (`adapt_window_torque_level`)
-        settings = dataclasses.replace(settings, sigma_torque_Nm=raised["raised_to_Nm"])
+    # the process levels raised by the run that wrote the checkpoints on its first window
+    # (`adapt_window_field_level`, `adapt_window_torque_level`)
+    for record_key, setting, value in (("field_error_level", "field_error_nT", "raised_to_nT"),
+                                       ("torque_level", "sigma_torque_Nm", "raised_to_Nm")):
+        raised = (done[0].record.get(record_key) or {}) if done else {}
+        if raised.get("kept"):
+            settings = dataclasses.replace(settings, **{setting: raised[value]})
     bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
                file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
     # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
