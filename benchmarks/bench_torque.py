@@ -51,12 +51,11 @@ def make_arc(folder: Path, seed: int, torque_Nm: float) -> Path:
 
 def run(case_path: Path, adapt: bool) -> dict:
     """The arc end to end with ``[smoother] adapt_torque = adapt``."""
-    case = load_case(case_path)
+    path = case_path
     if not adapt:
-        text = case_path.read_text().replace("[truth]", "[smoother]\nadapt_torque = false\n\n[truth]", 1)
-        off = case_path.with_name("case-off.toml")
-        off.write_text(text)
-        case = load_case(off)
+        path = case_path.with_name("case-off.toml")
+        path.write_text(case_path.read_text().replace("[truth]", "[smoother]\nadapt_torque = false\n\n[truth]", 1))
+    case = load_case(path)
     arc = build_arc(case)
     t0 = time.perf_counter()
     est = estimate(case, arc, "smoother")
