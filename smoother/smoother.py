@@ -137,7 +137,12 @@ def continuation(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sta
         base = dataclasses.replace(settings, field_error_nT=0.0) if early else settings
         if not rigid_stage and resolve is not None:
             base = resolve(base)
-        stage_settings = rigid_settings(base) if rigid_stage else base
+        # a rigid stage holds no faces whatever the case's panels (as an unresolved "auto" gives): the panel
+        # currents are dipole variation, and 18 face dipoles on the first minutes let the attitude wander
+        # (holdout-combined draw 0, a windowed run whose filter bank chose the faces before its first window:
+        # the 240-s stage took 54 iterations, the whole window slid 30 deg at a white-looking robust chi2/n
+        # 1.21; with face-free rigid stages, the same window 0.17 deg at 1.15)
+        stage_settings = rigid_settings(dataclasses.replace(base, panels="off")) if rigid_stage else base
         model = make_model(stage_settings, t_start_s, sub.t_s[-1], stage_dipole(dipole, L, stage_settings))
         layout = make_layout(sub.t_s, settings.shooting_interval_s, settings.max_step_s, t_start_s=t_start_s)
         xn = None if prev is not None else \

@@ -108,6 +108,31 @@ def test_a_start_that_reaches_a_failed_starts_fit_is_abandoned_there(short_case)
     assert again[0]["repeats"]["start"] == "seed candidate 0" and again[0]["repeats"]["rms_deg"] < 1e-6
 
 
+def test_a_continuations_rigid_stages_hold_no_faces_whatever_the_panels_setting(short_case, monkeypatch):
+    """With ``panels = "on"`` (a windowed run whose filter bank chose the faces, the faces check, a case that
+    sets it) the rigid stages are the face-free rigid model an unresolved "auto" gives, and the faces join at
+    the first stage that is not rigid.  Until 2026-12-24 they held 18 face dipoles on the first 240-960 s:
+    holdout-combined draw 0's first window slid 30 deg at robust chi2/n 1.21, where "auto" found 0.17 deg."""
+    case, arc, truth = short_case
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    sigma, _ = sm.reading_sigma(arc)
+    x0 = np.concatenate([truth.q[0], truth.omega_body_rad_s[0]])
+    start = nlp.Initial(x_nodes=x0[None], k=0.0431, c_knots=(0.0431 * truth.bias_nT[0])[None],
+                        m_knots=truth.dipole_Am2[0][None])
+    real_solve, faces = sm.solve, []
+
+    def solve(sub, inertia, st, model, init, sigma, **kw):
+        faces.append((round(sub.duration_s), model.torque, model.n_faces))
+        return real_solve(sub, inertia, st, model, init, sigma, **kw)
+
+    monkeypatch.setattr(sm, "solve", solve)
+    settings = SmootherSettings(panels="on", rigid_stage_s=240.0, rigid_check=False)
+    _, stages = sm.continuation(arc, inertia, settings, start, float(arc.t_s[0]), 120.0, sigma, "linear")
+    assert stages[0].get("model") == "rigid" and all(s.get("model") != "rigid" for s in stages[1:]), stages
+    assert faces[0] == (240, False, 0), faces                       # the rigid stage: no torque, no faces
+    assert all(torque and n == 6 for _, torque, n in faces[1:]), faces   # the six faces after it
+
+
 def test_a_rigid_stage_that_was_not_white_refutes_the_rigid_model():
     """Only a converged rigid stage above its white-noise limit 1 + 4 sqrt(2/n) refutes the rigid model."""
     def stage(L, n, chi2, model="rigid", status="Solve_Succeeded"):
