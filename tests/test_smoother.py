@@ -464,8 +464,12 @@ def test_a_weakly_determined_answer_gets_second_opinions_turned_about_the_field(
     2026-12-21 (the trees of 12-20 and 12-21 alike) the candidates led 10.3 deg RMS off with a 7.7-deg
     median sigma, the three turned starts stopped at IPOPT's iteration limit at 0.9628 against 0.9624, and the
     180-deg one, 116 deg away, made the status ambiguous; the commit that added this test (26bc019) gave 62.8
-    deg with a 5.4-deg sigma that day, flagged ambiguous.  Asserted is what held every time: the answer's error
-    against the truth (2.8, 10.3, 62.8 deg) is the machine's."""
+    deg with a 5.4-deg sigma that day, flagged ambiguous.  On 2026-12-24, with the faces check's rigid stages
+    face-free (17d3031), the faces' fit (0.96104) beat the walk's and the start turned 90 deg reached it too:
+    2.85 deg RMS with a 7.6-deg sigma (NEES 1.0), flagged weakly determined and not ambiguous (no other white
+    fit far away: the 180-deg start stopped at its iteration limit).  Asserted is what held every time: the
+    second opinions, and a status and warning that do not claim a confident answer; the answer's error against
+    the truth (2.8, 10.3, 62.8, 2.85 deg) is the machine's and the code's."""
     from smoother.pipeline import estimate
 
     case, arc, _ = _global_convergence_draw(tmp_path, 12, sweep="varied-missions")
@@ -473,8 +477,12 @@ def test_a_weakly_determined_answer_gets_second_opinions_turned_about_the_field(
     assert est.success, est.status
     turned = [a for a in est.stats["attempts"] if str(a["candidate"]).startswith("turned")]
     assert len(turned) == len(sm.TURNED_STARTS_DEG)
-    assert "ambiguous" in est.status and est.stats["ambiguity"]["rms_deg"] > 30
-    assert any("do not single out this attitude" in w for w in est.stats["warnings"])
+    if "ambiguous" in est.status:
+        assert est.stats["ambiguity"]["rms_deg"] > 30
+        assert any("do not single out this attitude" in w for w in est.stats["warnings"])
+    else:
+        assert "weakly determined" in est.status and np.median(np.degrees(est.sigma_att_rad)) > 3
+        assert any("the attitude is weakly determined" in w for w in est.stats["warnings"])
 
 
 @pytest.mark.slow
