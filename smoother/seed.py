@@ -226,25 +226,86 @@ def body_field_at_readings(states: np.ndarray, prop: Propagation, arc: Arc) -> n
     return np.take_along_axis(b, arc.axis[:, None, None], axis=2)[..., 0].T
 
 
-def fit_scale_offsets(b: np.ndarray, arc: Arc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+#: A reading that a candidate misses by more than this many noise scales is an outlier to the search's polish
+#: and its fit test: it is left out of the candidate's k and offsets and counts as this many scales in its
+#: cost (a truncated square).  The scale is the larger of the readings' sigma and the candidate's own residual
+#: scale (1.4826 x the median absolute residual), so a smooth misfit (a wrong candidate's, its largest
+#: residual under 1.5 of its scales) keeps its least-squares cost, and a right candidate with a gross outlier
+#: in its sub-arc is not pulled off by it (holdout-combined draw 15: the best of a 360-s sub-arc holding
+#: readings 220 sigma off polished 0.5 deg from the truth at 12.3 sigma RMS, outlier-aware 0.1 deg at 3.9).
+#: Gaussian noise passes 5 scales once in 1.7 million readings.
+SEED_CLIP = 5.0
+#: At most this fraction of a candidate's readings is truncated (the largest residuals): outliers are rare
+#: (the sweeps' defects up to 3 %), and a wrong candidate that hid a larger part of its misfit that way fitted
+#: the rest well (holdout-combined draw 7, with the search's own cost outlier-aware and no such bound: 2.1
+#: sigma RMS 37 deg off).
+SEED_CLIP_FRACTION = 0.05
+#: Reweighting passes of the outlier-aware fit (the second changes k and the offsets by ~1e-3 of the first's).
+SEED_CLIP_PASSES = 2
+
+
+def _scale_offsets(b: np.ndarray, y: np.ndarray, axis: np.ndarray, keep: np.ndarray | None):
+    """Least squares of ``y = k b + c[axis]`` per candidate (row of b, P x N) over the readings ``keep`` (P x N)
+    holds (all when None), k >= 0; -> k (P,), c (P, 3), residuals (P, N) of every reading."""
+    masks = [axis == a for a in range(3)]
+    if keep is None:
+        nax = np.array([max(int(np.sum(mk)), 1) for mk in masks], dtype=float)
+        # eliminate c per axis: c_a = mean_a(y - k b); then k from the centred data
+        yb = np.broadcast_to(np.array([np.sum(y[mk]) for mk in masks]) / nax, (len(b), 3))  # (P, 3)
+        bb = np.stack([np.sum(b[:, mk], axis=1) for mk in masks], axis=1) / nax             # (P, 3)
+        w = 1.0
+    else:
+        w = keep.astype(float)
+        nax = np.stack([np.maximum(np.sum(w[:, mk], axis=1), 1.0) for mk in masks], axis=1)
+        yb = np.stack([np.sum(w[:, mk] * y[mk][None, :], axis=1) for mk in masks], axis=1) / nax
+        bb = np.stack([np.sum(w[:, mk] * b[:, mk], axis=1) for mk in masks], axis=1) / nax
+    y_c = y[None, :] - yb[:, axis]                                                         # (P, N)
+    b_c = b - bb[:, axis]                                                                  # (P, N)
+    k = np.maximum(np.sum(w * b_c * y_c, axis=1) / np.maximum(np.sum(w * b_c * b_c, axis=1), 1e-30), 0.0)
+    c = yb - k[:, None] * bb
+    return k, c, y[None, :] - k[:, None] * b - c[:, axis]
+
+
+def _clip_limits(res: np.ndarray, sigma: float) -> np.ndarray:
+    """Each candidate's truncation (P, 1): `SEED_CLIP` noise scales, or higher where more than
+    `SEED_CLIP_FRACTION` of its readings lie beyond (then the largest of them only)."""
+    scale = np.maximum(sigma, 1.4826 * np.median(np.abs(res), axis=1))
+    n = res.shape[1]
+    n_cap = max(1, int(SEED_CLIP_FRACTION * n))
+    if n_cap >= n:
+        return np.full((len(res), 1), np.inf)
+    kth = np.partition(np.abs(res), n - n_cap - 1, axis=1)[:, n - n_cap - 1]
+    return np.maximum(SEED_CLIP * scale, kth)[:, None]
+
+
+def _clipped_fit(b: np.ndarray, arc: Arc, sigma: float | None):
+    """k (P,), c (P, 3) and the residuals (P, N); with ``sigma`` outlier-aware: the residuals truncated at
+    `_clip_limits` (their squares are the truncated squares of the cost) after `SEED_CLIP_PASSES` fits
+    without the readings beyond; without it plain least squares."""
+    k, c, res = _scale_offsets(b, arc.y, arc.axis, None)
+    if sigma is None:
+        return k, c, res
+    for _ in range(SEED_CLIP_PASSES):
+        keep = np.abs(res) <= _clip_limits(res, sigma)
+        if np.all(keep):
+            break
+        k, c, res = _scale_offsets(b, arc.y, arc.axis, keep)
+    limit = _clip_limits(res, sigma)
+    return k, c, np.clip(res, -limit, limit)
+
+
+def fit_scale_offsets(b: np.ndarray, arc: Arc, sigma: float | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
     """Linear least squares of ``y = k b + c[axis]`` for each candidate, with k >= 0.
 
     b (P, N) -> k (P,), c (P, 3) sensor units, residual sum of squares (P,).
+    With the readings' ``sigma``, outlier-aware: the readings a candidate misses by more than `SEED_CLIP`
+    noise scales are left out of its fit and count as that many in its sum (`_clipped_fit`).
     Each candidate's numbers are reduced along its own row only (no matrix
     products, whose blocking depends on P), so a batch split into chunks
     (`in_threads`) gives them to the last bit.
     """
-    y, axis = arc.y, arc.axis
-    masks = [axis == a for a in range(3)]
-    nax_safe = np.array([max(int(np.sum(mk)), 1) for mk in masks], dtype=float)
-    # eliminate c per axis: c_a = mean_a(y - k b); then k from the centred data
-    yb = np.array([np.sum(y[mk]) for mk in masks]) / nax_safe                         # (3,)
-    bb = np.stack([np.sum(b[:, mk], axis=1) for mk in masks], axis=1) / nax_safe      # (P, 3)
-    y_c = y - yb[axis]                                                                # (N,)
-    b_c = b - bb[:, axis]                                                             # (P, N)
-    k = np.maximum(np.sum(b_c * y_c[None, :], axis=1) / np.maximum(np.sum(b_c * b_c, axis=1), 1e-30), 0.0)
-    c = yb[None, :] - k[:, None] * bb
-    res = y[None, :] - k[:, None] * b - c[:, axis]
+    k, c, res = _clipped_fit(b, arc, sigma)
     return k, c, np.sum(res * res, axis=1)
 
 
@@ -272,6 +333,7 @@ class SeedResult:
     covered_s: float = 0.0
     max_rate_deg_s: float = 0.0     # the rate bound of the search that found it (`search`)
     widenings: int = 0              # the searches `search` made with wider bounds, kept or not
+    restarts: int = 0               # the searches `search` made with other random streams, kept or not
     notes: list = field(default_factory=list)      # what `search` did beyond one search, for the events
 
     @property
@@ -296,6 +358,14 @@ def decode(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 SEED_RMS_HOPELESS = 4.0
 #: How many times `search` may double its rate bounds when nothing within them fits (5 -> 10 -> 20 deg/s).
 RATE_WIDENINGS = 2
+#: How many searches `search` makes at one rate bound, each with its own random stream, before it doubles the
+#: bound.  The DE's population can converge into a wrong basin however large it is: holdout-combined draw 1
+#: (a 12U at 4.8 deg/s, one axis every 6 s) on its 120-s sub-arc found the truth's basin with 3 of 12 random
+#: streams, 125 deg off at 8.2 sigma with the others, with the population of 240 or of 960 alike; doubling
+#: the bounds (all its rate components within 5 deg/s) only made the needle smaller.
+SEARCH_STREAMS = 4
+#: The random streams of one bound's searches: the seed plus this times 1, 2, ...
+STREAM_STRIDE = 7919
 
 
 def rate_reach_deg_s(settings: SeedSettings) -> float:
@@ -305,33 +375,47 @@ def rate_reach_deg_s(settings: SeedSettings) -> float:
 
 def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
            sigma: float | None = None) -> SeedResult:
-    """`search_once`; where even its best does not fit the sub-arc, again with the rate bounds doubled.
+    """`search_once`; where even its best does not fit the sub-arc, again with other streams and wider bounds.
 
     A best candidate beyond `SEED_RMS_HOPELESS` reading sigmas RMS (``sigma``, default the arc's or the
-    data's own) means nothing within the bounds fits the sub-arc: most often a tumble faster than they
-    allow (a 1-h arc at 12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92
-    sigma and 0.24 deg from the truth within 10).  The bounds are doubled up to `RATE_WIDENINGS` times
-    while the best stays hopeless, and a wider search is kept only if its best fits: an arc whose
-    readings the bounds serve is searched exactly as before.  The result's ``max_rate_deg_s`` is the
-    bound of the search kept, its wall and evaluations count every search, ``notes`` tell what was done.
+    data's own; outliers count as `SEED_CLIP` sigmas) means the search missed the truth's basin or nothing
+    within the bounds fits the sub-arc.  The search is made again with other random streams, up to
+    `SEARCH_STREAMS` searches at the bound, and then with the bounds doubled (up to `RATE_WIDENINGS` times),
+    as many again at each: a tumble faster than the bounds allow (a 1-h arc at 12 deg/s, 6, -4 and 9 a
+    component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from the truth within 10) is
+    found the second way, a needle the first missed the first way.  The first search that fits is kept;
+    when none does, the best of those at the case's bounds (a wider search's spurious fast fit is never
+    kept).  An arc whose first search fits is searched exactly once.  The result's ``max_rate_deg_s`` is
+    the bound of the search kept, its wall and evaluations count every search, ``widenings`` the searches
+    at wider bounds, ``restarts`` those with other streams, ``notes`` tell what was done.
     """
     sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
-    sd = search_once(arc, inertia, settings, progress)
-    wall, evals, wide, notes, widenings = sd.wall_s, sd.evaluations, settings, [], 0
-    while widenings < RATE_WIDENINGS and sd.rms > SEED_RMS_HOPELESS * sigma:
-        widenings += 1
-        wide = dataclasses.replace(wide, max_rate_deg_s=2.0 * wide.max_rate_deg_s)
-        notes.append(f"the search's best fits its {sd.covered_s:.0f}-s sub-arc at {sd.rms / sigma:.3g} sigma "
-                     f"RMS: searching rates up to {wide.max_rate_deg_s:g} deg/s a component")
-        other = search_once(arc, inertia, wide, progress)
+    sd = search_once(arc, inertia, settings, progress, sigma=sigma)
+    wall, evals, notes, widenings, restarts = sd.wall_s, sd.evaluations, [], 0, 0
+    best = sd
+    plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(SEARCH_STREAMS)][1:]
+    for level, stream in plan:
+        if best.rms <= SEED_RMS_HOPELESS * sigma:
+            break
+        wide = dataclasses.replace(settings, max_rate_deg_s=settings.max_rate_deg_s * 2.0 ** level,
+                                   seed=settings.seed + STREAM_STRIDE * stream)
+        widenings, restarts = widenings + (level > 0), restarts + (stream > 0)
+        notes.append(f"the search's best fits its {best.covered_s:.0f}-s sub-arc at {best.rms / sigma:.3g} "
+                     f"sigma RMS: searching again, rates up to {wide.max_rate_deg_s:g} deg/s a component"
+                     + (f", random stream {stream + 1}" if stream else ""))
+        other = search_once(arc, inertia, wide, progress, sigma=sigma)
         wall, evals = wall + other.wall_s, evals + other.evaluations
         if other.rms <= SEED_RMS_HOPELESS * sigma:
-            sd = other
-            notes.append(f"the wider search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
-    return dataclasses.replace(sd, wall_s=wall, evaluations=evals, notes=notes, widenings=widenings)
+            best = other
+            notes.append(f"that search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
+        elif level == 0 and other.rms < best.rms:
+            best = other
+    return dataclasses.replace(best, wall_s=wall, evaluations=evals, notes=notes, widenings=widenings,
+                               restarts=restarts)
 
 
-def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None) -> SeedResult:
+def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
+                sigma: float | None = None) -> SeedResult:
     """Find the basin of the truth with no initial guess, within the rate bounds of ``settings``.
 
     1. DE over attitude and rate (6-D, no dipole) on the first ``subarc_s``:
@@ -342,9 +426,14 @@ def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress
        sub-arc, and returned best first.  Growing the arc is left to the
        multiple-shooting solver (`smoother.continuation`): single shooting
        lost the basin when the arc was doubled, multiple shooting did not.
+
+    The polish and the fit of the best are outlier-aware with the readings' ``sigma`` (default the arc's or the
+    data's own: `fit_scale_offsets`); the DE's cost is least squares (it ranks a population mostly far from the
+    truth, and a bound on what outliers may hide let a wrong candidate through there: `SEED_CLIP_FRACTION`).
     """
     t_start = time.perf_counter()
     t0 = arc.t_s[0]
+    sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
     sub = arc.slice(t0, t0 + settings.subarc_s)
     prop = step_grid(sub, settings.step_s)
     bounds = [(-np.pi, np.pi)] * 3 + [(-settings.max_rate_deg_s, settings.max_rate_deg_s)] * 3
@@ -383,7 +472,7 @@ def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress
         if len(keep) >= settings.candidates:
             break
     z = np.concatenate([pop[keep], np.zeros((len(keep), 3))], axis=1)
-    z, c = polish(z, sub, prop, inertia, iterations=20)
+    z, c = polish(z, sub, prop, inertia, iterations=20, sigma=sigma)
     z[:, 6:9] = np.clip(z[:, 6:9], -settings.max_dipole_Am2, settings.max_dipole_Am2)
     n_eval += 21 * len(z) * 10
     order = np.argsort(c)
@@ -393,7 +482,7 @@ def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress
     part, pr, L = sub, prop, settings.subarc_s
     x0, m = decode(z[0])
     states = propagate(x0[None], pr, m[None], inertia)
-    k, cc, squares = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
+    k, cc, squares = fit_scale_offsets(body_field_at_readings(states, pr, part), part, sigma)
     return SeedResult(t0_s=float(t0), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(squares[0]),
                       rms=float(np.sqrt(squares[0] / part.n)), history=history, candidates=z,
                       wall_s=time.perf_counter() - t_start, evaluations=n_eval, covered_s=float(L),
@@ -425,30 +514,32 @@ def _distinct_polished(z: np.ndarray, c: np.ndarray, angle_deg: float = 2.0,
 
 
 def seed_from_candidate(z: np.ndarray, arc: Arc, inertia: dyn.Inertia, covered_s: float,
-                        step_s: float) -> "SeedResult":
-    """A SeedResult from one (polished) search vector, for re-seeding from the next candidate."""
+                        step_s: float, sigma: float | None = None) -> "SeedResult":
+    """A SeedResult from one (polished) search vector, for re-seeding from the next candidate (its k, offsets
+    and cost outlier-aware with the readings' ``sigma``, as the search's: `fit_scale_offsets`)."""
     part = arc.slice(arc.t_s[0], arc.t_s[0] + covered_s)
     pr = step_grid(part, step_s)
     x0, m = decode(z)
     states = propagate(x0[None], pr, m[None], inertia)
-    k, cc, rss = fit_scale_offsets(body_field_at_readings(states, pr, part), part)
+    k, cc, rss = fit_scale_offsets(body_field_at_readings(states, pr, part), part, sigma)
     return SeedResult(t0_s=float(arc.t_s[0]), x0=x0, m_body_Am2=m, k=float(k[0]), c=cc[0], cost=float(rss[0]),
                       rms=float(np.sqrt(rss[0] / part.n)), covered_s=covered_s)
 
 
-def _residuals(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia) -> np.ndarray:
-    """Variable-projection residuals (P, N) of search vectors z (P, 9): k and c eliminated."""
+def _residuals(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia,
+               sigma: float | None = None) -> np.ndarray:
+    """Variable-projection residuals (P, N) of search vectors z (P, 9): k and c eliminated (with ``sigma``
+    outlier-aware, the outliers' residuals truncated: `_clipped_fit`)."""
     def one(zc: np.ndarray) -> np.ndarray:
         x0, m = decode(zc)
         b = body_field_at_readings(propagate(x0, prop, m, inertia), prop, sub)
-        k, c, _ = fit_scale_offsets(b, sub)
-        return sub.y[None, :] - k[:, None] * b - c[:, sub.axis]
+        return _clipped_fit(b, sub, sigma)[2]
 
     return in_threads(one, np.atleast_2d(z))
 
 
 def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, iterations: int = 25,
-           fd_step: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+           fd_step: np.ndarray | None = None, sigma: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Batched Levenberg-Marquardt on the variable-projection residuals of many candidates at once.
 
     z (K, 9) -> (polished z (K, 9), residual sums of squares (K,)).  The
@@ -460,11 +551,11 @@ def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, ite
     K, d = z.shape
     h = np.array([1e-4] * 3 + [1e-3] * 3 + [1e-4] * (d - 6)) if fd_step is None else fd_step
     lam = np.full(K, 1e-2)
-    r = _residuals(z, sub, prop, inertia)
+    r = _residuals(z, sub, prop, inertia, sigma)
     cost = np.sum(r * r, axis=1)
     for _ in range(iterations):
         pert = z[:, None, :] + np.eye(d)[None] * h[None, None, :]          # (K, d, d)
-        rp = _residuals(pert.reshape(-1, d), sub, prop, inertia).reshape(K, d, -1)
+        rp = _residuals(pert.reshape(-1, d), sub, prop, inertia, sigma).reshape(K, d, -1)
         J = (rp - r[:, None, :]) / h[None, :, None]                         # (K, d, N)
         JtJ = J @ np.swapaxes(J, 1, 2)
         Jtr = J @ r[..., None]
@@ -472,7 +563,7 @@ def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, ite
         A = JtJ + lam[:, None, None] * (np.eye(d)[None] * np.maximum(diag, 1e-12)[:, :, None])
         delta = -np.linalg.solve(A, Jtr)[..., 0]
         z_new = z + delta
-        r_new = _residuals(z_new, sub, prop, inertia)
+        r_new = _residuals(z_new, sub, prop, inertia, sigma)
         cost_new = np.sum(r_new * r_new, axis=1)
         better = cost_new < cost
         z[better], r[better], cost[better] = z_new[better], r_new[better], cost_new[better]

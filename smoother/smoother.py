@@ -319,7 +319,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         elif tried + 1 < len(sd.candidates):
             tried += 1
             cand = seedmod.seed_from_candidate(sd.candidates[tried], arc, inertia, sd.covered_s,
-                                               seed_settings.step_s)
+                                               seed_settings.step_s, sigma=sigma)
             if cand.rms > SEED_RMS_HOPELESS * sigma:
                 # candidates come best first: this and the rest do not fit the sub-arc (global sweep draw 8:
                 # nine candidates at 5-100 sigma, each costing a 240-s stage); search again instead
@@ -462,6 +462,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         "n_readings": int(np.sum(sol.layout.reading >= 0)),
         "seed": {"wall_s": sum(r.wall_s for r in searches), "evaluations": sum(r.evaluations for r in searches),
                  "rms": sd.rms, "covered_s": sd.covered_s, "widenings": sum(r.widenings for r in searches),
+                 "restarts": sum(r.restarts for r in searches),
                  "max_rate_deg_s": sd.max_rate_deg_s,
                  "compiled_step": seedmod.step_compiled(inertia),
                  "cost_history": sd.history},

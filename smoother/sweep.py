@@ -100,6 +100,8 @@ _TAIL_COLUMNS = (
     # the process torque's density the answer was solved at, N m/sqrt(Hz): the case's, or raised by the
     # readings' evidence (`smoother.adapt_torque_level`; a windowed run's from its first window)
     "torque_density_Nm",
+    # the DE searches made again at the same bounds with other random streams (`seed.search`)
+    "seed_restarts",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -791,7 +793,8 @@ def _solver_columns(stats: dict) -> dict:
             if windows else None,
             "model": None if windows else _answer_model(stats),
             "seed_widenings": stats.get("seed", {}).get("widenings"),
-            "torque_density_Nm": _torque_density(stats)}
+            "torque_density_Nm": _torque_density(stats),
+            "seed_restarts": stats.get("seed", {}).get("restarts")}
 
 
 def _torque_density(stats: dict) -> float | None:

@@ -288,6 +288,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
     chi2r = sol.chi2_robust(sigma)
     accepted = found.accepted and chi2r <= settings.chi2_accept
     info = {"seed_s": found.stats["seed"]["wall_s"], "seed_widenings": found.stats["seed"]["widenings"],
+            "seed_restarts": found.stats["seed"]["restarts"],
             "seed_attempts": len(found.stats["attempts"]),
             "seed_events": found.stats["events"], "max_step_s": settings.max_step_s}
     return sol, chi2r, accepted, info
@@ -806,7 +807,8 @@ def _stitch(arc, windows, cores, records, seams, bias_parts, dipole_parts, field
         "iterations": int(sum(r["iterations"] for r in records)),
         "wall_s": time.perf_counter() - t_all, "resumed_windows": n_resumed,
         "seed": {"wall_s": float(sum(r.get("seed_s", 0.0) for r in records)),
-                 "widenings": int(sum(r.get("seed_widenings", 0) for r in records))},
+                 "widenings": int(sum(r.get("seed_widenings", 0) for r in records)),
+                 "restarts": int(sum(r.get("seed_restarts", 0) for r in records))},
     }
     success = n_ok == len(windows)
     status = "Solve_Succeeded (all windows accepted)" if success else \

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from smoother import attitude as att
 from smoother import dynamics as dyn
@@ -96,13 +97,13 @@ def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_b
 
 def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_are_searched_as_before(tmp_path):
     """At 12 deg/s (6, -4, 9 a component) nothing within the default 5 deg/s a component fits the sub-arc;
-    `search` doubles the bounds (once or twice: here the 10-deg/s search missed, the 20-deg/s one found it)
+    `search` tries other random streams at them (`SEARCH_STREAMS` searches in all), then doubles the bounds
     and finds the truth's basin.  The flare case, whose search's best fits its sub-arc, is searched by one
     search, the same as `search_once`'s to the last bit.  (The tests' 0.64-deg/s short case is not: its
     best fits at 23 sigma, and the wider search finds a better fit.)"""
     from smoother.case import load_case
     from smoother.pipeline import build_arc
-    from smoother.seed import SEED_RMS_HOPELESS, search, search_once
+    from smoother.seed import SEARCH_STREAMS, SEED_RMS_HOPELESS, search, search_once
     from smoother.settings import SeedSettings
     from smoother.simulator import simulate_spec
     from smoother.telemetry import read_truth
@@ -118,7 +119,8 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     assert narrow.rms > SEED_RMS_HOPELESS * 1.0
     found = search(arc, inertia, settings, sigma=1.0)
     assert found.max_rate_deg_s in (10.0, 20.0) and found.rms < 1.5 and found.notes[-1].endswith("kept")
-    assert found.widenings == {10.0: 1, 20.0: 2}[found.max_rate_deg_s]
+    assert found.restarts >= SEARCH_STREAMS - 1 and 1 <= found.widenings <= 2 * SEARCH_STREAMS
+    assert sum("random stream" in n for n in found.notes) == found.restarts
     assert found.wall_s > narrow.wall_s and found.evaluations > narrow.evaluations
     i = int(np.searchsorted(truth.t_s, found.t0_s - 1e-6))
     assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[i])) < 2.0
@@ -127,7 +129,73 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     flare = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
     arc, inertia = build_arc(flare), dyn.Inertia(flare.inertia_kg_m2)
     plain, once = search(arc, inertia, settings, sigma=1.0), search_once(arc, inertia, settings)
-    assert once.rms < 1.5 and plain.notes == [] and plain.widenings == 0
+    assert once.rms < 1.5 and plain.notes == [] and plain.widenings == 0 and plain.restarts == 0
     assert plain.max_rate_deg_s == settings.max_rate_deg_s
     np.testing.assert_array_equal(plain.x0, once.x0)
     np.testing.assert_array_equal(plain.candidates, once.candidates)
+
+
+def test_a_search_that_missed_the_needle_searches_again_with_other_streams_at_the_same_bounds(tmp_path):
+    """Holdout-combined draw 1 (a 12U at 4.8 deg/s, all rate components within the default 5 deg/s, one axis
+    every 6 s): the first search's population converged 125 deg off at 8.2 sigma; widening the bounds made
+    the needle smaller (the seed of 18 searches took 2805 s).  `search` tries other random streams at the
+    same bounds first; one of them finds the truth's basin, and nothing is widened."""
+    from smoother.case import load_case
+    from smoother.pipeline import build_arc
+    from smoother.seed import SEED_RMS_HOPELESS, search, search_once
+    from smoother.settings import SeedSettings
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+    from smoother.telemetry import read_truth
+
+    root = Path(__file__).resolve().parents[1]
+    task = [t for t in tasks(load_sweep(root / "cases" / "sweeps" / "holdout-combined.toml"))
+            if t.draw == 1 and t.replicate == 0][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path)
+    case = load_case(tmp_path / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "truth.csv")
+    inertia, settings, sigma = dyn.Inertia(case.inertia_kg_m2), SeedSettings(), 2.0
+    first = search_once(arc, inertia, settings, sigma=sigma)
+    assert first.rms > SEED_RMS_HOPELESS * sigma
+    assert np.degrees(att.error_angle_rad(first.x0[:4], truth.q[0])) > 90.0
+    found = search(arc, inertia, settings, sigma=sigma)
+    assert found.widenings == 0 and found.restarts >= 1 and found.max_rate_deg_s == settings.max_rate_deg_s
+    assert found.rms < 1.5 * sigma and found.notes[-1].endswith("kept")
+    assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[0])) < 2.0
+    assert np.degrees(np.linalg.norm(found.x0[4:] - truth.omega_body_rad_s[0])) < 0.1
+
+
+def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_outlier_out():
+    """`seed.fit_scale_offsets` with the readings' sigma: a right candidate with one reading 300 sigma off
+    fits the others as if it were not there and counts it as `SEED_CLIP` sigmas; a wrong candidate's smooth
+    misfit keeps its least-squares sum to the last bit; and no more than `SEED_CLIP_FRACTION` of a
+    candidate's readings is ever truncated."""
+    from smoother.seed import SEED_CLIP, SEED_CLIP_FRACTION, _clipped_fit, fit_scale_offsets
+
+    rng = np.random.default_rng(11)
+    n, sigma = 240, 2.0
+    t = np.arange(n) * 0.5
+    axis = np.arange(n) % 3
+    b_true = 30000.0 * np.sin(2 * np.pi * t / 90.0 + axis)
+    y = 0.04 * b_true + np.array([5.0, -3.0, 8.0])[axis] + sigma * rng.normal(size=n)
+    arc = type("A", (), {"y": y, "axis": axis})()
+    clean = fit_scale_offsets(b_true[None], arc, sigma)
+    assert clean[2][0] == fit_scale_offsets(b_true[None], arc)[2][0]        # nothing beyond: least squares
+    y_bad = y.copy()
+    y_bad[77] += 300 * sigma
+    bad = type("A", (), {"y": y_bad, "axis": axis})()
+    plain, robust = fit_scale_offsets(b_true[None], bad), fit_scale_offsets(b_true[None], bad, sigma)
+    assert np.sqrt(plain[2][0] / n) > 15 * sigma
+    assert np.sqrt(robust[2][0] / n) < 1.2 * sigma
+    assert abs(robust[0][0] - clean[0][0]) < 1e-4 and np.allclose(robust[1], clean[1], atol=0.5)
+    res = _clipped_fit(b_true[None], bad, sigma)[2][0]
+    assert abs(res[77]) == pytest.approx(SEED_CLIP * max(sigma, 1.4826 * np.median(np.abs(res))), rel=0.05)
+    wrong = (30000.0 * np.sin(2 * np.pi * t / 70.0 + 2 * axis))[None]        # a smooth misfit
+    assert fit_scale_offsets(wrong, arc, sigma)[2][0] == fit_scale_offsets(wrong, arc)[2][0]
+    spiky = b_true.copy()
+    spiky[::4] += 20000.0                                                     # a quarter of the readings off
+    res = _clipped_fit(spiky[None], arc, sigma)[2][0]
+    plain_res = _clipped_fit(spiky[None], arc, None)[2][0]
+    assert np.sum(np.abs(res) < np.abs(plain_res) - 1e-9) <= int(SEED_CLIP_FRACTION * n) + 1
