@@ -244,19 +244,19 @@ SEED_CLIP_FRACTION = 0.05
 SEED_CLIP_PASSES = 2
 
 
-def _scale_offsets(b: np.ndarray, y: np.ndarray, axis: np.ndarray, keep: np.ndarray | None):
-    """Least squares of ``y = k b + c[axis]`` per candidate (row of b, P x N) over the readings ``keep`` (P x N)
-    holds (all when None), k >= 0; -> k (P,), c (P, 3), residuals (P, N) of every reading."""
+def _scale_offsets(b: np.ndarray, y: np.ndarray, axis: np.ndarray, weight: np.ndarray | None):
+    """Least squares of ``y = k b + c[axis]`` per candidate (row of b, P x N) with the readings' weights
+    ``weight`` (P x N; all 1 when None), k >= 0; -> k (P,), c (P, 3), residuals (P, N) of every reading."""
     masks = [axis == a for a in range(3)]
-    if keep is None:
+    if weight is None:
         nax = np.array([max(int(np.sum(mk)), 1) for mk in masks], dtype=float)
         # eliminate c per axis: c_a = mean_a(y - k b); then k from the centred data
         yb = np.broadcast_to(np.array([np.sum(y[mk]) for mk in masks]) / nax, (len(b), 3))  # (P, 3)
         bb = np.stack([np.sum(b[:, mk], axis=1) for mk in masks], axis=1) / nax             # (P, 3)
         w = 1.0
     else:
-        w = keep.astype(float)
-        nax = np.stack([np.maximum(np.sum(w[:, mk], axis=1), 1.0) for mk in masks], axis=1)
+        w = weight
+        nax = np.stack([np.maximum(np.sum(w[:, mk], axis=1), 1e-30) for mk in masks], axis=1)
         yb = np.stack([np.sum(w[:, mk] * y[mk][None, :], axis=1) for mk in masks], axis=1) / nax
         bb = np.stack([np.sum(w[:, mk] * b[:, mk], axis=1) for mk in masks], axis=1) / nax
     y_c = y[None, :] - yb[:, axis]                                                         # (P, N)
@@ -279,19 +279,27 @@ def _clip_limits(res: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def _clipped_fit(b: np.ndarray, arc: Arc, sigma: float | None):
-    """k (P,), c (P, 3) and the residuals (P, N); with ``sigma`` outlier-aware: the residuals truncated at
+    """k (P,), c (P, 3) and the residuals (P, N).  Without ``sigma`` plain least squares.  With it
+    outlier-aware and weighted as the smoother weighs the readings (`Arc.weights`: a reading whose value
+    moves fast under timing jitter is noisier; holdout-combined draw 3, 0.09 s of jitter at 3.9 deg/s: the
+    truth fits its sub-arc at 4.9 sigma RMS unweighted, 1.03 weighted): the weighted residuals, truncated at
     `_clip_limits` (their squares are the truncated squares of the cost) after `SEED_CLIP_PASSES` fits
-    without the readings beyond; without it plain least squares."""
+    without the readings beyond."""
     k, c, res = _scale_offsets(b, arc.y, arc.axis, None)
     if sigma is None:
         return k, c, res
+    w = getattr(arc, "weight", None)
+    w = np.ones(len(arc.y)) if w is None else np.asarray(w, float)
+    w2 = np.broadcast_to(w * w, res.shape)
+    if getattr(arc, "weight", None) is not None:
+        k, c, res = _scale_offsets(b, arc.y, arc.axis, w2)
     for _ in range(SEED_CLIP_PASSES):
-        keep = np.abs(res) <= _clip_limits(res, sigma)
+        keep = np.abs(res * w) <= _clip_limits(res * w, sigma)
         if np.all(keep):
             break
-        k, c, res = _scale_offsets(b, arc.y, arc.axis, keep)
-    limit = _clip_limits(res, sigma)
-    return k, c, np.clip(res, -limit, limit)
+        k, c, res = _scale_offsets(b, arc.y, arc.axis, w2 * keep)
+    limit = _clip_limits(res * w, sigma)
+    return k, c, np.clip(res * w, -limit, limit)
 
 
 def fit_scale_offsets(b: np.ndarray, arc: Arc, sigma: float | None = None) -> tuple[np.ndarray, np.ndarray,
