@@ -382,16 +382,16 @@ def rate_reach_deg_s(settings: SeedSettings) -> float:
 
 
 def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
-           sigma: float | None = None) -> SeedResult:
+           sigma: float | None = None, streams: int = SEARCH_STREAMS) -> SeedResult:
     """`search_once`; where even its best does not fit the sub-arc, again with other streams and wider bounds.
 
     A best candidate beyond `SEED_RMS_HOPELESS` reading sigmas RMS (``sigma``, default the arc's or the
     data's own; outliers count as `SEED_CLIP` sigmas) means the search missed the truth's basin or nothing
     within the bounds fits the sub-arc.  The search is made again with other random streams, up to
-    `SEARCH_STREAMS` searches at the bound, and then with the bounds doubled (up to `RATE_WIDENINGS` times),
-    as many again at each: a tumble faster than the bounds allow (a 1-h arc at 12 deg/s, 6, -4 and 9 a
-    component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from the truth within 10) is
-    found the second way, a needle the first missed the first way.  The first search that fits is kept;
+    ``streams`` searches at the bound (default `SEARCH_STREAMS`), and then with the bounds doubled (up to
+    `RATE_WIDENINGS` times), as many again at each: a tumble faster than the bounds allow (a 1-h arc at
+    12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from
+    the truth within 10) is found the second way, a needle the first missed the first way.  The first search that fits is kept;
     when none does, the best of those at the case's bounds (a wider search's spurious fast fit is never
     kept).  An arc whose first search fits is searched exactly once.  The result's ``max_rate_deg_s`` is
     the bound of the search kept, its wall and evaluations count every search, ``widenings`` the searches
@@ -401,7 +401,7 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     sd = search_once(arc, inertia, settings, progress, sigma=sigma)
     wall, evals, notes, widenings, restarts = sd.wall_s, sd.evaluations, [], 0, 0
     best = sd
-    plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(SEARCH_STREAMS)][1:]
+    plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(max(1, streams))][1:]
     for level, stream in plan:
         if best.rms <= SEED_RMS_HOPELESS * sigma:
             break

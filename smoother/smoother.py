@@ -332,7 +332,9 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
                                                 subarc_s=1.5 * seed_settings.subarc_s,
                                                 generations=int(1.5 * seed_settings.generations))
-            sd = seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma)
+            # one stream a bound: this search is itself a new stream, on a longer sub-arc, and a case whose
+            # searches keep missing would otherwise pay `seed.SEARCH_STREAMS` times for each of them
+            sd = seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma, streams=1)
             events.extend(sd.notes)
             seed_settings = dataclasses.replace(seed_settings, max_rate_deg_s=sd.max_rate_deg_s)
             searches.append(sd)
