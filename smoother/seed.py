@@ -393,9 +393,10 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from
     the truth within 10) is found the second way, a needle the first missed the first way.  The first
     search that fits is kept; when none does, the best of those at the case's bounds (a wider search's
-    spurious fast fit is never kept).  An arc whose first search fits is searched exactly once.  The result's ``max_rate_deg_s`` is
-    the bound of the search kept, its wall and evaluations count every search, ``widenings`` the searches
-    at wider bounds, ``restarts`` those with other streams, ``notes`` tell what was done.
+    spurious fast fit is never kept).  An arc whose first search fits is searched exactly once.  The
+    result's ``max_rate_deg_s`` is the bound of the search kept, its wall and evaluations count every
+    search, ``widenings`` the searches at wider bounds, ``restarts`` those with other streams, ``notes``
+    tell what was done.
     """
     sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
     sd = search_once(arc, inertia, settings, progress, sigma=sigma)
