@@ -230,11 +230,15 @@ def body_field_at_readings(states: np.ndarray, prop: Propagation, arc: Arc) -> n
 #: and its fit test: it is left out of the candidate's k and offsets and counts as this many scales in its
 #: cost (a truncated square).  The scale is the larger of the readings' sigma and the candidate's own residual
 #: scale (1.4826 x the median absolute residual), so a smooth misfit (a wrong candidate's, its largest
-#: residual under 1.5 of its scales) keeps its least-squares cost, and a right candidate with a gross outlier
-#: in its sub-arc is not pulled off by it (holdout-combined draw 15: the best of a 360-s sub-arc holding
-#: readings 220 sigma off polished 0.5 deg from the truth at 12.3 sigma RMS, outlier-aware 0.1 deg at 3.9).
-#: Gaussian noise passes 5 scales once in 1.7 million readings.
-SEED_CLIP = 5.0
+#: residual within a few of its scales) keeps its least-squares cost, and a right candidate with a gross
+#: outlier in its sub-arc is not pulled off by it (holdout-combined draw 15: the best of a 360-s sub-arc holding
+#: readings 220 sigma off polished 0.5 deg from the truth at 12.3 sigma RMS, outlier-aware 0.3 deg at 1.25).
+#: Ten, not fewer: at 5 a wrong candidate's polish of a model-consistent arc (global-convergence draw 40, a
+#: 0.09-deg/s rotator whose candidates all fit their sub-arc at 1.005 sigma) truncated a reading on the way and
+#: ended 1.4 deg elsewhere, which sent the run to another basin; at 10 its 24 candidates are the least-squares
+#: ones to the last digit printed.  The outliers that wreck a least-squares seed are far beyond (the sweeps'
+#: 67-455 sigma).
+SEED_CLIP = 10.0
 #: At most this fraction of a candidate's readings is truncated (the largest residuals): outliers are rare
 #: (the sweeps' defects up to 3 %), and a wrong candidate that hid a larger part of its misfit that way fitted
 #: the rest well (holdout-combined draw 7, with the search's own cost outlier-aware and no such bound: 2.1

@@ -188,7 +188,7 @@ def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_ou
     bad = type("A", (), {"y": y_bad, "axis": axis})()
     plain, robust = fit_scale_offsets(b_true[None], bad), fit_scale_offsets(b_true[None], bad, sigma)
     assert np.sqrt(plain[2][0] / n) > 15 * sigma
-    assert np.sqrt(robust[2][0] / n) < 1.2 * sigma
+    assert np.sqrt(robust[2][0] / n) < 1.3 * sigma
     assert abs(robust[0][0] - clean[0][0]) < 1e-4 and np.allclose(robust[1], clean[1], atol=0.5)
     res = _clipped_fit(b_true[None], bad, sigma)[2][0]
     assert abs(res[77]) == pytest.approx(SEED_CLIP * max(sigma, 1.4826 * np.median(np.abs(res))), rel=0.05)
