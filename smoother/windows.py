@@ -616,7 +616,8 @@ def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc
     return sol, r, settings
 
 
-def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float):
+def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float,
+                   progress=None):
     """Resolve ``panels = "auto"`` for every window on the first window's readings.
 
     One process model for every window (arrival costs and seams compare like with like).  The filter
@@ -631,13 +632,14 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
     """
     from .seed import search
 
-    first_seed = search(first, inertia, seed_settings, sigma=sigma)
+    first_seed = search(first, inertia, seed_settings, progress=progress, sigma=sigma)
     resolved, record = sm.choose_panels(first, inertia, settings, first_seed)
     found = None
     if record["chosen"] == "walk":
         # with the case's rigid_check, as on a single arc: a first window whose readings the rigid model fits
         # to the noise holds nothing either process model must explain, and the faces check is skipped
-        found = sm.find_solution(first, inertia, settings, seed_settings, sigma, seed_result=first_seed)
+        found = sm.find_solution(first, inertia, settings, seed_settings, sigma, progress=progress,
+                                 seed_result=first_seed)
         faces = found.stats.get("faces_check")
         if faces is not None:
             record = dict(record, faces_check=faces)
@@ -647,6 +649,24 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
             record = dict(record, faces_check={"chosen": "walk", "why": "the rigid model fits the first window "
                                                                       "to the noise"})
     return resolved, record, first_seed, found
+
+
+def _window_progress(bar, window_number, n_windows: int):
+    """The progress callback of the window being solved (`smoother.find_solution`'s protocol): what its fresh
+    start is doing (the DE search's generations, every tenth; the polish; each continuation stage solved) on the
+    bar's postfix, so that a first window or a re-seed that takes minutes is not a bar standing at its start
+    (holdout-combined draw 1's first window had stood 47 min at 0 %)."""
+    def show(*args):
+        if len(args) == 3 and args[0] == "de" and args[1] % 10 == 0:
+            text = f"seed: DE generation {args[1]}"
+        elif len(args) == 3 and args[0] == "polish":
+            text = f"seed: polished on {args[1]} s"
+        elif len(args) == 1 and isinstance(args[0], dict) and "length_s" in args[0]:
+            text = f"{args[0]['length_s']:.0f} s solved, chi2/n {args[0].get('chi2', float('nan')):.3g}"
+        else:
+            return
+        bar.set_postfix_str(f"window {window_number()}/{n_windows}: {text}")
+    return show
 
 
 def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings,
@@ -671,13 +691,19 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                 old.unlink()
     panels_choice = first_seed = first_found = None
     auto = settings.panels == "auto" and bool(windows)
+    # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
+    cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows = [], [], [], [], [], [], []
+    bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
+               file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+    inner = _window_progress(bar, lambda: len(records) + 1, len(windows)) if progress is not None else None
     if auto and done and "process_model" in done[0].record:
         # chosen by the run that wrote the checkpoints (the same inputs, so the same choice)
         settings = dataclasses.replace(settings, panels=done[0].record["process_model"]["panels"])
         panels_choice = done[0].record["process_model"]["choice"]
     elif auto:
         settings, panels_choice, first_seed, first_found = _process_model(
-            arc.slice(windows[0].start_s, windows[0].stop_s), inertia, settings, seed_settings, sigma)
+            arc.slice(windows[0].start_s, windows[0].stop_s), inertia, settings, seed_settings, sigma,
+            progress=inner)
     # the process levels raised by the run that wrote the checkpoints on its first window
     # (`adapt_window_field_level`, `adapt_window_torque_level`)
     for record_key, setting, value in (("field_error_level", "field_error_nT", "raised_to_nT"),
@@ -685,10 +711,6 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         raised = (done[0].record.get(record_key) or {}) if done else {}
         if raised.get("kept"):
             settings = dataclasses.replace(settings, **{setting: raised[value]})
-    bar = tqdm(total=round(arc.duration_s), unit="s", desc="smoother windows", disable=progress is None,
-               file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
-    # what the run keeps: the stitched readings (cores), the records, and only the last window's solution
-    cores, records, seams, bias_parts, dipole_parts, field_parts, k_rows = [], [], [], [], [], [], []
     last: WindowResult | None = None
     prev_sol: nlp.Solution | None = None
 
@@ -745,7 +767,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         # the next window's arrival cost and filter warm start with this one's estimate, when it follows (not
         # after the first window, whose field-level adaptation may replace its solution)
         follows = w is not windows[0] and n + 1 < len(windows) and not windows[n + 1].first
-        sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=None,
+        sol, r = solve_window(arc, w, pred, prev_chi2, inertia, settings, seed_settings, sigma, progress=inner,
                               extend_s=ws.extend_s, seed_result=first_seed if w is windows[0] else None,
                               found=first_found if w is windows[0] else None,
                               ahead=windows[n + 1] if follows else None)

@@ -523,3 +523,23 @@ def test_a_windowed_runs_chi_square_weighs_jittered_readings_as_its_windows_do(t
     weighted = nlp.robust_chi2(est.residual * arc.weights_at(est.t_s), est.sigma_meas)
     assert est.stats["chi2_robust"] == weighted < 1.3
     assert nlp.robust_chi2(est.residual, est.sigma_meas) > 1.5 * weighted
+
+
+def test_the_window_being_solved_shows_its_seed_and_stages_on_the_bar():
+    """`windows._window_progress`: a fresh start's DE generations (every tenth), its polish and each
+    continuation stage reach the bar's postfix with the window's number, so a first window that takes minutes
+    is not a bar standing at 0 %; other calls are ignored."""
+    from smoother.windows import _window_progress
+
+    shown = []
+    bar = type("Bar", (), {"set_postfix_str": lambda self, s: shown.append(s)})()
+    n = [0]
+    show = _window_progress(bar, lambda: n[0] + 1, 3)
+    show("de", 7, 1.0)
+    show("de", 10, 2.5)
+    show("polish", 120, 1.5)
+    n[0] = 1
+    show({"length_s": 480.0, "chi2": 1.02, "status": "Solve_Succeeded", "iterations": 12})
+    show({"other": 1})
+    assert shown == ["window 1/3: seed: DE generation 10", "window 1/3: seed: polished on 120 s",
+                     "window 2/3: 480 s solved, chi2/n 1.02"]
