@@ -285,6 +285,14 @@ class Search:
         return whole
 
 
+#: How many of `find_solution`'s re-searches lengthen the search's sub-arc and generations (1.5x each); the later
+#: ones keep that length, with other streams.  A search's cost grows as both, 2.25x a re-search: holdout-combined
+#: draw 1's eight re-searches reached a 3075-s sub-arc and 1537 generations, 2805 s of seed for a window, and no
+#: search past 405 s was measured to find a basin the shorter ones missed (the 12.4-deg/s arc of 2026-12-24:
+#: every longer one failed the same way; holdout-defects draw 2 at 529e1b9: its 405-, 607-s ones hopeless).
+RESEARCH_GROWTHS = 3
+
+
 def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, sigma: float,
                   progress=None, seed_result=None) -> Found:
     """Reconstruct one arc with no initial guess: DE seed, continuation, acceptance test, re-seeds.
@@ -329,9 +337,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
         if cand is None:
             # every useful polished candidate tried: search again, longer sub-arc, more generations,
             # other random stream
+            grow = 1.5 if len(searches) <= RESEARCH_GROWTHS else 1.0
             seed_settings = dataclasses.replace(seed_settings, seed=seed_settings.seed + 1000 * attempt,
-                                                subarc_s=1.5 * seed_settings.subarc_s,
-                                                generations=int(1.5 * seed_settings.generations))
+                                                subarc_s=grow * seed_settings.subarc_s,
+                                                generations=int(grow * seed_settings.generations))
             # one stream a bound: this search is itself a new stream, on a longer sub-arc, and a case whose
             # searches keep missing would otherwise pay `seed.SEARCH_STREAMS` times for each of them
             sd = seedmod.search(arc, inertia, seed_settings, progress=progress, sigma=sigma, streams=1)
