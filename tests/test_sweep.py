@@ -401,19 +401,20 @@ def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
              "attempts": [{"stages": [{"length_s": 240.0}, tried]}, {"stages": [{"length_s": 240.0}, rescued]}]}
     assert sweep._solver_columns(batch) == {"seed_s": 2.5, "solve_s": 7.0, "attempts": 2, "rescued_stages": 1,
                                             "reseeds": None, "model": "panels", "seed_widenings": 1,
-                                            "torque_density_Nm": None}
+                                            "torque_density_Nm": None, "seed_restarts": None}
     assert sweep._solver_columns(dict(batch, model_choice={"chosen": "rigid"}))["model"] == "rigid"
     weighed = {"density_Nm": 2e-7, "tried": [{}]}
     assert sweep._solver_columns(dict(batch, torque_level=weighed))["torque_density_Nm"] == 2e-7
     raised = dict(weighed, raised_to_Nm=6.3e-7)
     assert sweep._solver_columns(dict(batch, torque_level=raised))["torque_density_Nm"] == 6.3e-7
     assert sweep._solver_columns(dict(batch, panels="off", model_choice=None))["model"] == "walk"
-    windows = {"seed": {"wall_s": 3.0, "widenings": 0}, "windows": [{}, {}],
+    windows = {"seed": {"wall_s": 3.0, "widenings": 0, "restarts": 1}, "windows": [{}, {}],
                "events": [{"kind": "re-seed"}, {"kind": "staged"}, {"kind": "re-seed"}]}
     assert sweep._solver_columns(windows) == {"seed_s": 3.0, "solve_s": None, "attempts": None,
                                               "rescued_stages": 0, "reseeds": 2, "model": None,
-                                              "seed_widenings": 0, "torque_density_Nm": None}
+                                              "seed_widenings": 0, "torque_density_Nm": None,
+                                              "seed_restarts": 1}
     assert sweep._solver_columns({"iterations": 0}) == {}           # a filter: nothing to say
-    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-10:] == \
+    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-11:] == \
         ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model", "chi2_robust", "weak_fraction",
-         "seed_widenings", "torque_density_Nm"]
+         "seed_widenings", "torque_density_Nm", "seed_restarts"]
