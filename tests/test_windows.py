@@ -358,7 +358,7 @@ def test_a_windowed_run_lets_the_smoothers_fits_check_the_banks_walk(monkeypatch
     monkeypatch.setattr(sm, "choose_panels", lambda arc, inertia, s, sd: (
         dataclasses.replace(s, panels="off"), {"chosen": "walk", "log_likelihood": {"walk": 1.0, "panels": 0.0}}))
     monkeypatch.setattr(sm, "find_solution", fake_find)
-    monkeypatch.setattr("smoother.seed.search", lambda arc, inertia, s, sigma=None: "the search")
+    monkeypatch.setattr("smoother.seed.search", lambda arc, inertia, s, progress=None, sigma=None: "the search")
     settings, record, first_seed, first_found = wn._process_model("first", None, SmootherSettings(panels="auto"),
                                                                   SeedSettings(), 1.0)
     # the case's rigid_check (default on) reaches the first window's search, as on a single arc
