@@ -345,7 +345,8 @@ def test_a_tumble_beyond_the_searchs_rate_bounds_is_reconstructed(tmp_path):
     arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
-    assert any("searching rates up to" in e for e in est.stats["events"]), est.stats["events"]
+    # the search missed within the default bounds and was made again wider (after its other streams there)
+    assert any(f"rates up to {r} deg/s" in e for e in est.stats["events"] for r in (10, 20)), est.stats["events"]
     idx = np.searchsorted(truth.t_s, est.t_s - 1e-6)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.3
 
