@@ -289,21 +289,18 @@ def _clipped_fit(b: np.ndarray, arc: Arc, sigma: float | None):
     truth fits its sub-arc at 4.9 sigma RMS unweighted, 1.03 weighted): the weighted residuals, truncated at
     `_clip_limits` (their squares are the truncated squares of the cost) after `SEED_CLIP_PASSES` fits
     without the readings beyond."""
-    k, c, res = _scale_offsets(b, arc.y, arc.axis, None)
     if sigma is None:
-        return k, c, res
-    w = getattr(arc, "weight", None)
-    w = np.ones(len(arc.y)) if w is None else np.asarray(w, float)
-    w2 = np.broadcast_to(w * w, res.shape)
-    if getattr(arc, "weight", None) is not None:
-        k, c, res = _scale_offsets(b, arc.y, arc.axis, w2)
-    for _ in range(SEED_CLIP_PASSES):
-        keep = np.abs(res * w) <= _clip_limits(res * w, sigma)
-        if np.all(keep):
-            break
+        return _scale_offsets(b, arc.y, arc.axis, None)
+    w = arc.weights()
+    w2 = np.broadcast_to(w * w, b.shape)
+    k, c, res = _scale_offsets(b, arc.y, arc.axis, None if arc.weight is None else w2)
+    for n_pass in range(SEED_CLIP_PASSES + 1):
+        r = res * w
+        limit = _clip_limits(r, sigma)
+        keep = np.abs(r) <= limit
+        if n_pass == SEED_CLIP_PASSES or np.all(keep):
+            return k, c, np.clip(r, -limit, limit)
         k, c, res = _scale_offsets(b, arc.y, arc.axis, w2 * keep)
-    limit = _clip_limits(res * w, sigma)
-    return k, c, np.clip(res * w, -limit, limit)
 
 
 def fit_scale_offsets(b: np.ndarray, arc: Arc, sigma: float | None = None) -> tuple[np.ndarray, np.ndarray,

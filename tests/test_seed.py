@@ -172,6 +172,9 @@ def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_ou
     fits the others as if it were not there and counts it as `SEED_CLIP` sigmas; a wrong candidate's smooth
     misfit keeps its least-squares sum to the last bit; and no more than `SEED_CLIP_FRACTION` of a
     candidate's readings is ever truncated."""
+    import dataclasses
+
+    from smoother.arc import Arc
     from smoother.seed import SEED_CLIP, SEED_CLIP_FRACTION, _clipped_fit, fit_scale_offsets
 
     rng = np.random.default_rng(11)
@@ -180,12 +183,13 @@ def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_ou
     axis = np.arange(n) % 3
     b_true = 30000.0 * np.sin(2 * np.pi * t / 90.0 + axis)
     y = 0.04 * b_true + np.array([5.0, -3.0, 8.0])[axis] + sigma * rng.normal(size=n)
-    arc = type("A", (), {"y": y, "axis": axis})()
+    arc = Arc(epoch0=np.datetime64("2024-01-01T00:00:00"), t_s=t, axis=axis, y=y, b_gcrf_nT=np.zeros((n, 3)),
+              r_gcrf_km=np.zeros((n, 3)), env_at=None)
     clean = fit_scale_offsets(b_true[None], arc, sigma)
     assert clean[2][0] == fit_scale_offsets(b_true[None], arc)[2][0]        # nothing beyond: least squares
     y_bad = y.copy()
     y_bad[77] += 300 * sigma
-    bad = type("A", (), {"y": y_bad, "axis": axis})()
+    bad = dataclasses.replace(arc, y=y_bad)
     plain, robust = fit_scale_offsets(b_true[None], bad), fit_scale_offsets(b_true[None], bad, sigma)
     assert np.sqrt(plain[2][0] / n) > 15 * sigma
     assert np.sqrt(robust[2][0] / n) < 1.3 * sigma
