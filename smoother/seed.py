@@ -375,6 +375,13 @@ RATE_WIDENINGS = 2
 SEARCH_STREAMS = 4
 #: The random streams of one bound's searches: the seed plus this times 1, 2, ...
 STREAM_STRIDE = 7919
+#: How many searches `search` makes at the case's bounds on every arc, its own streams each, keeping the
+#: one that fits its sub-arc best.  A wrong basin can fit a sparse sub-arc within `SEED_RMS_HOPELESS`, if
+#: a little worse than the truth's: holdout-defects draw 2 (61 readings on 120 s, 2.5 % outliers) lands
+#: 121.8 deg off at 0.60 sigma with the default stream, 0.9 deg off at 0.56 with each of the three others;
+#: a longer sub-arc did not separate them better (240 s: two of four right).  A second stream costs one
+#: more search (2-5 s) on every arc.
+SEARCH_STREAMS_ALWAYS = 2
 
 
 def rate_reach_deg_s(settings: SeedSettings) -> float:
@@ -383,39 +390,54 @@ def rate_reach_deg_s(settings: SeedSettings) -> float:
 
 
 def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
-           sigma: float | None = None, streams: int = SEARCH_STREAMS) -> SeedResult:
-    """`search_once`; where even its best does not fit the sub-arc, again with other streams and wider bounds.
+           sigma: float | None = None, streams: int = SEARCH_STREAMS,
+           always: int = SEARCH_STREAMS_ALWAYS) -> SeedResult:
+    """`search_once` with ``always`` random streams, the best fit kept; where even that does not fit the
+    sub-arc, again with other streams and wider bounds.
 
-    A best candidate beyond `SEED_RMS_HOPELESS` reading sigmas RMS (``sigma``, default the arc's or the
-    data's own; outliers count as `SEED_CLIP` sigmas) means the search missed the truth's basin or nothing
-    within the bounds fits the sub-arc.  The search is made again with other random streams, up to
-    ``streams`` searches at the bound (default `SEARCH_STREAMS`), and then with the bounds doubled (up to
+    The first ``always`` searches (default `SEARCH_STREAMS_ALWAYS`, at most ``streams``) are made on every
+    arc at the case's bounds, each with its own random stream, and the best fit of them is kept: a DE
+    population converges into one basin, and on a sparse sub-arc a wrong one can fit nearly as well as the
+    truth's.  A best candidate beyond `SEED_RMS_HOPELESS` reading sigmas RMS (``sigma``, default the arc's
+    or the data's own; outliers count as `SEED_CLIP` sigmas) means the search missed the truth's basin or
+    nothing within the bounds fits the sub-arc.  The search is then made again with other random streams, up
+    to ``streams`` searches at the bound (default `SEARCH_STREAMS`), and then with the bounds doubled (up to
     `RATE_WIDENINGS` times), as many again at each: a tumble faster than the bounds allow (a 1-h arc at
     12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from
-    the truth within 10) is found the second way, a needle the first missed the first way.  The first
-    search that fits is kept; when none does, the best of those at the case's bounds (a wider search's
-    spurious fast fit is never kept).  An arc whose first search fits is searched exactly once.  The
-    result's ``max_rate_deg_s`` is the bound of the search kept, its wall and evaluations count every
-    search, ``widenings`` the searches at wider bounds, ``restarts`` those with other streams, ``notes``
-    tell what was done.
+    the truth within 10) is found the second way, a needle the first missed the first way.  Beyond the
+    first ``always``, the first search that fits is kept; when none does, the best of those at the case's
+    bounds (a wider search's spurious fast fit is never kept).  The result's ``max_rate_deg_s`` is the
+    bound of the search kept, its wall and evaluations count every search, ``widenings`` the searches at
+    wider bounds, ``restarts`` those with other streams (the deliberate ones included), ``notes`` tell
+    what was done beyond the deliberate streams, and which of those was kept when it was not the first.
     """
     sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
+    streams = max(1, streams)
+    always = min(max(1, always), streams)
     sd = search_once(arc, inertia, settings, progress, sigma=sigma)
     wall, evals, notes, widenings, restarts = sd.wall_s, sd.evaluations, [], 0, 0
     best = sd
-    plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(max(1, streams))][1:]
+    plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(streams)][1:]
     for level, stream in plan:
-        if best.rms <= SEED_RMS_HOPELESS * sigma:
+        deliberate = level == 0 and stream < always
+        if best.rms <= SEED_RMS_HOPELESS * sigma and not deliberate:
             break
         wide = dataclasses.replace(settings, max_rate_deg_s=settings.max_rate_deg_s * 2.0 ** level,
                                    seed=settings.seed + STREAM_STRIDE * stream)
         widenings, restarts = widenings + (level > 0), restarts + (stream > 0)
-        notes.append(f"the search's best fits its {best.covered_s:.0f}-s sub-arc at {best.rms / sigma:.3g} "
-                     f"sigma RMS: searching again, rates up to {wide.max_rate_deg_s:g} deg/s a component"
-                     + (f", random stream {stream + 1}" if stream else ""))
+        if not deliberate:
+            notes.append(f"the search's best fits its {best.covered_s:.0f}-s sub-arc at {best.rms / sigma:.3g} "
+                         f"sigma RMS: searching again, rates up to {wide.max_rate_deg_s:g} deg/s a component"
+                         + (f", random stream {stream + 1}" if stream else ""))
         other = search_once(arc, inertia, wide, progress, sigma=sigma)
         wall, evals = wall + other.wall_s, evals + other.evaluations
-        if other.rms <= SEED_RMS_HOPELESS * sigma:
+        if deliberate:
+            if other.rms < best.rms:
+                notes.append(f"random stream {stream + 1} of the {always} made on every arc fits the "
+                             f"{other.covered_s:.0f}-s sub-arc better than the first ({other.rms / sigma:.3g} "
+                             f"against {best.rms / sigma:.3g} sigma RMS): kept")
+                best = other
+        elif other.rms <= SEED_RMS_HOPELESS * sigma:
             best = other
             notes.append(f"that search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
         elif level == 0 and other.rms < best.rms:

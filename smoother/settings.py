@@ -130,10 +130,11 @@ class SeedSettings:
 
     subarc_s: float = _f(120.0, "length of the first sub-arc, searched by DE over attitude and rate, s",
                          minimum=0.0, exclusive_minimum=True)
-    max_rate_deg_s: float = _f(5.0, "bound on each rate component searched, deg/s; where nothing within it fits "
-                               "the sub-arc (the best beyond 4 sigma RMS) the search is made again with other "
-                               "random streams (4 searches in all), then with it doubled, up to twice (a faster "
-                               "tumble)", minimum=0.0, exclusive_minimum=True)
+    max_rate_deg_s: float = _f(5.0, "bound on each rate component searched, deg/s (two searches within it on "
+                               "every arc, their own random streams, the better fit kept); where nothing within "
+                               "it fits the sub-arc (the best beyond 4 sigma RMS) the search is made again with "
+                               "other random streams (4 searches in all), then with it doubled, up to twice (a "
+                               "faster tumble)", minimum=0.0, exclusive_minimum=True)
     max_dipole_Am2: float = _f(0.2, "bound on each dipole component searched, A m^2 (0: no dipole)", minimum=0.0)
     population: int = _f(240, "DE population size (all evaluated at once)", minimum=10)
     generations: int = _f(60, "DE generation limit", minimum=1)

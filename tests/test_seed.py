@@ -98,8 +98,9 @@ def test_the_seeds_compiled_step_gives_the_virtual_machines_states_to_the_last_b
 def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_are_searched_as_before(tmp_path):
     """At 12 deg/s (6, -4, 9 a component) nothing within the default 5 deg/s a component fits the sub-arc;
     `search` tries other random streams at them (`SEARCH_STREAMS` searches in all), then doubles the bounds
-    and finds the truth's basin.  The flare case, whose search's best fits its sub-arc, is searched by one
-    search, the same as `search_once`'s to the last bit.  (The tests' 0.64-deg/s short case is not: its
+    and finds the truth's basin.  The flare case, whose first search's best fits its sub-arc better than
+    the second stream's (`SEARCH_STREAMS_ALWAYS`), keeps the first, the same as `search_once`'s to the last
+    bit.  (The tests' 0.64-deg/s short case is not: its
     best fits at 23 sigma, and the wider search finds a better fit.)"""
     from smoother.case import load_case
     from smoother.pipeline import build_arc
@@ -120,7 +121,7 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     found = search(arc, inertia, settings, sigma=1.0)
     assert found.max_rate_deg_s in (10.0, 20.0) and found.rms < 1.5 and found.notes[-1].endswith("kept")
     assert found.restarts >= SEARCH_STREAMS - 1 and 1 <= found.widenings <= 2 * SEARCH_STREAMS
-    assert sum("random stream" in n for n in found.notes) == found.restarts
+    assert sum("searching again" in n and "random stream" in n for n in found.notes) == found.restarts - 1
     assert found.wall_s > narrow.wall_s and found.evaluations > narrow.evaluations
     i = int(np.searchsorted(truth.t_s, found.t0_s - 1e-6))
     assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[i])) < 2.0
@@ -129,7 +130,7 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     flare = load_case(Path(__file__).resolve().parents[1] / "cases" / "avion-2024-02-22-flare" / "case.toml")
     arc, inertia = build_arc(flare), dyn.Inertia(flare.inertia_kg_m2)
     plain, once = search(arc, inertia, settings, sigma=1.0), search_once(arc, inertia, settings)
-    assert once.rms < 1.5 and plain.notes == [] and plain.widenings == 0 and plain.restarts == 0
+    assert once.rms < 1.5 and plain.notes == [] and plain.widenings == 0 and plain.restarts == 1
     assert plain.max_rate_deg_s == settings.max_rate_deg_s
     np.testing.assert_array_equal(plain.x0, once.x0)
     np.testing.assert_array_equal(plain.candidates, once.candidates)
@@ -165,6 +166,39 @@ def test_a_search_that_missed_the_needle_searches_again_with_other_streams_at_th
     assert found.rms < 1.5 * sigma and found.notes[-1].endswith("kept")
     assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[0])) < 2.0
     assert np.degrees(np.linalg.norm(found.x0[4:] - truth.omega_body_rad_s[0])) < 0.1
+
+
+def test_a_wrong_basin_that_fits_a_sparse_sub_arc_loses_to_the_second_stream_made_on_every_arc(tmp_path):
+    """Holdout-defects draw 2 (round-robin at 0.5 Hz: 61 readings on the 120-s sub-arc, 2.5 % outliers):
+    the default stream's search lands 122 deg off, yet fits the sub-arc within `SEED_RMS_HOPELESS` (0.60
+    sigma); the truth's basin fits it a little better (0.56).  `search` always makes a second stream at the
+    case's bounds and keeps the better fit, with a note saying so; nothing is widened."""
+    from smoother.case import load_case
+    from smoother.pipeline import build_arc
+    from smoother.seed import SEED_RMS_HOPELESS, search, search_once
+    from smoother.settings import SeedSettings
+    from smoother.simulator import simulate, write_case
+    from smoother.sweep import estimator_case, load_sweep, tasks
+    from smoother.telemetry import read_truth
+
+    root = Path(__file__).resolve().parents[1]
+    task = [t for t in tasks(load_sweep(root / "cases" / "sweeps" / "holdout-defects.toml"))
+            if t.draw == 2 and t.replicate == 0][0]
+    sim = simulate(task.spec)
+    sim.case = estimator_case(sim.case, task)
+    write_case(sim, tmp_path)
+    case = load_case(tmp_path / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "truth.csv")
+    inertia, settings = dyn.Inertia(case.inertia_kg_m2), SeedSettings()
+    first = search_once(arc, inertia, settings)
+    assert first.rms < SEED_RMS_HOPELESS * arc.sigma
+    assert np.degrees(att.error_angle_rad(first.x0[:4], truth.q[0])) > 90.0
+    found = search(arc, inertia, settings)
+    assert found.widenings == 0 and found.restarts == 1 and found.rms < first.rms
+    assert len(found.notes) == 1 and "random stream 2" in found.notes[0] and found.notes[0].endswith("kept")
+    assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[0])) < 2.0
+    plain = search(arc, inertia, settings, always=1)
+    np.testing.assert_array_equal(plain.x0, first.x0)
 
 
 def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_outlier_out():
