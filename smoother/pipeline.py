@@ -71,22 +71,15 @@ def _beyond_reach(case, arc: Arc) -> str:
 
 
 def _progress_printer(stream=None):
-    """The progress lines' printer, to ``stream`` (default: ``sys.stderr`` as it is when a line is printed; bound
-    at import it was whatever stream stood there then: a test's captured stream, closed since)."""
+    """The progress lines' printer (`smoother.describe_progress`), to ``stream`` (default: ``sys.stderr`` as it is
+    when a line is printed; bound at import it was whatever stream stood there then: a test's captured stream,
+    closed since)."""
+    from .smoother import describe_progress
+
     def show(*args):
-        out = stream if stream is not None else sys.stderr
-        if len(args) == 3:
-            stage, n, cost = args
-            if stage == "de" and n % 10 == 0:
-                print(f"  seed: DE generation {n}, best cost {cost:.4g}", file=out, flush=True)
-            elif stage == "polish":
-                print(f"  seed: polished on the first {n} s, best cost {cost:.4g}", file=out, flush=True)
-        elif len(args) == 1 and isinstance(args[0], dict):
-            s = args[0]
-            robust = f" (robust {s['chi2_robust']:.3g}, the acceptance test's)" if "chi2_robust" in s else ""
-            model = f", {s['model']} model" if s.get("model") else ""
-            print(f"  smoother: {s['length_s']:.0f} s solved{model}, {s['status']}, {s['iterations']} iterations, "
-                  f"chi2/n {s['chi2']:.3g}{robust}", file=out, flush=True)
+        text = describe_progress(*args)
+        if text is not None:
+            print(f"  {text}", file=stream if stream is not None else sys.stderr, flush=True)
     return show
 
 

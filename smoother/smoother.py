@@ -36,6 +36,30 @@ from .seed import SEED_RMS_HOPELESS
 from .settings import SmootherSettings
 
 
+def describe_progress(*args, brief: bool = False) -> str | None:
+    """The text of one progress call of `find_solution`'s protocol, or None for a call not shown.
+
+    The protocol: ``("de", generation, best cost)`` from the DE search (shown every tenth generation),
+    ``("polish", sub-arc s, best cost)`` after its polish, and a continuation stage's record (a dict with
+    ``length_s``, ``status``, ``iterations``, ``chi2`` and, where it differs, ``chi2_robust`` and ``model``).
+    ``brief``: the short form a progress bar's postfix holds (no costs, iterations or status).
+    """
+    if len(args) == 3 and args[0] == "de" and args[1] % 10 == 0:
+        return f"seed: DE generation {args[1]}" + ("" if brief else f", best cost {args[2]:.4g}")
+    if len(args) == 3 and args[0] == "polish":
+        return (f"seed: polished on {args[1]} s" if brief else
+                f"seed: polished on the first {args[1]} s, best cost {args[2]:.4g}")
+    if len(args) == 1 and isinstance(args[0], dict) and "length_s" in args[0]:
+        s = args[0]
+        if brief:
+            return f"{s['length_s']:.0f} s solved, chi2/n {s.get('chi2', float('nan')):.3g}"
+        robust = f" (robust {s['chi2_robust']:.3g}, the acceptance test's)" if "chi2_robust" in s else ""
+        model = f", {s['model']} model" if s.get("model") else ""
+        return (f"smoother: {s['length_s']:.0f} s solved{model}, {s['status']}, {s['iterations']} iterations, "
+                f"chi2/n {s['chi2']:.3g}{robust}")
+    return None
+
+
 #: Step of the propagation that finds the fastest rate of a start (`continuation`), s.
 RATE_PROBE_STEP_S = 2.0
 

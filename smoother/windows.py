@@ -654,18 +654,12 @@ def _process_model(first: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
 def _window_progress(bar, window_number, n_windows: int):
     """The progress callback of the window being solved (`smoother.find_solution`'s protocol): what its fresh
     start is doing (the DE search's generations, every tenth; the polish; each continuation stage solved) on the
-    bar's postfix, so that a first window or a re-seed that takes minutes is not a bar standing at its start
-    (holdout-combined draw 1's first window had stood 47 min at 0 %)."""
+    bar's postfix, in `smoother.describe_progress`'s brief form, so that a first window or a re-seed that takes
+    minutes is not a bar standing at its start (holdout-combined draw 1's first window had stood 47 min at 0 %)."""
     def show(*args):
-        if len(args) == 3 and args[0] == "de" and args[1] % 10 == 0:
-            text = f"seed: DE generation {args[1]}"
-        elif len(args) == 3 and args[0] == "polish":
-            text = f"seed: polished on {args[1]} s"
-        elif len(args) == 1 and isinstance(args[0], dict) and "length_s" in args[0]:
-            text = f"{args[0]['length_s']:.0f} s solved, chi2/n {args[0].get('chi2', float('nan')):.3g}"
-        else:
-            return
-        bar.set_postfix_str(f"window {window_number()}/{n_windows}: {text}")
+        text = sm.describe_progress(*args, brief=True)
+        if text is not None:
+            bar.set_postfix_str(f"window {window_number()}/{n_windows}: {text}")
     return show
 
 

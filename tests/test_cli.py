@@ -198,7 +198,13 @@ def test_the_progress_line_of_a_stage_shows_the_robust_chi_square_and_the_model(
     show({"length_s": 960.0, "status": "Solve_Succeeded", "iterations": 38, "chi2": 162.0, "chi2_robust": 3.72,
           "model": "rigid"})
     show({"length_s": 1920.0, "status": "Solve_Succeeded", "iterations": 51, "chi2": 102.0, "chi2_robust": 1.003})
+    show("de", 9, 5.0)
+    show("de", 20, 41312.5)
+    show("polish", 120, 103.6)
+    show({"other": 1})
     lines = out.getvalue().splitlines()
+    assert lines[2:] == ["  seed: DE generation 20, best cost 4.131e+04", "  seed: polished on the first 120 s, "
+                         "best cost 103.6"]
     assert lines[0] == ("  smoother: 960 s solved, rigid model, Solve_Succeeded, 38 iterations, chi2/n 162 "
                         "(robust 3.72, the acceptance test's)")
     assert lines[1].startswith("  smoother: 1920 s solved, Solve_Succeeded,") and "robust 1" in lines[1]
