@@ -141,22 +141,11 @@ def test_a_search_that_missed_the_needle_searches_again_with_other_streams_at_th
     every 6 s): the first search's population converged 125 deg off at 8.2 sigma; widening the bounds made
     the needle smaller (the seed of 18 searches took 2805 s).  `search` tries other random streams at the
     same bounds first; one of them finds the truth's basin, and nothing is widened."""
-    from smoother.case import load_case
-    from smoother.pipeline import build_arc
     from smoother.seed import SEED_RMS_HOPELESS, search, search_once
     from smoother.settings import SeedSettings
-    from smoother.simulator import simulate, write_case
-    from smoother.sweep import estimator_case, load_sweep, tasks
-    from smoother.telemetry import read_truth
+    from test_smoother import _sweep_case
 
-    root = Path(__file__).resolve().parents[1]
-    task = [t for t in tasks(load_sweep(root / "cases" / "sweeps" / "holdout-combined.toml"))
-            if t.draw == 1 and t.replicate == 0][0]
-    sim = simulate(task.spec)
-    sim.case = estimator_case(sim.case, task)
-    write_case(sim, tmp_path)
-    case = load_case(tmp_path / "case.toml")
-    arc, truth = build_arc(case), read_truth(tmp_path / "truth.csv")
+    case, arc, truth = _sweep_case(tmp_path, "holdout-combined", lambda t: t.draw == 1 and t.replicate == 0)
     inertia, settings, sigma = dyn.Inertia(case.inertia_kg_m2), SeedSettings(), 2.0
     first = search_once(arc, inertia, settings, sigma=sigma)
     assert first.rms > SEED_RMS_HOPELESS * sigma
@@ -173,22 +162,11 @@ def test_a_wrong_basin_that_fits_a_sparse_sub_arc_loses_to_the_second_stream_mad
     the default stream's search lands 122 deg off, yet fits the sub-arc within `SEED_RMS_HOPELESS` (0.60
     sigma); the truth's basin fits it a little better (0.56).  `search` always makes a second stream at the
     case's bounds and keeps the better fit, with a note saying so; nothing is widened."""
-    from smoother.case import load_case
-    from smoother.pipeline import build_arc
     from smoother.seed import SEED_RMS_HOPELESS, search, search_once
     from smoother.settings import SeedSettings
-    from smoother.simulator import simulate, write_case
-    from smoother.sweep import estimator_case, load_sweep, tasks
-    from smoother.telemetry import read_truth
+    from test_smoother import _sweep_case
 
-    root = Path(__file__).resolve().parents[1]
-    task = [t for t in tasks(load_sweep(root / "cases" / "sweeps" / "holdout-defects.toml"))
-            if t.draw == 2 and t.replicate == 0][0]
-    sim = simulate(task.spec)
-    sim.case = estimator_case(sim.case, task)
-    write_case(sim, tmp_path)
-    case = load_case(tmp_path / "case.toml")
-    arc, truth = build_arc(case), read_truth(tmp_path / "truth.csv")
+    case, arc, truth = _sweep_case(tmp_path, "holdout-defects", lambda t: t.draw == 2 and t.replicate == 0)
     inertia, settings = dyn.Inertia(case.inertia_kg_m2), SeedSettings()
     first = search_once(arc, inertia, settings)
     assert first.rms < SEED_RMS_HOPELESS * arc.sigma
