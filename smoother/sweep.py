@@ -100,7 +100,8 @@ _TAIL_COLUMNS = (
     # the process torque's density the answer was solved at, N m/sqrt(Hz): the case's, or raised by the
     # readings' evidence (`smoother.adapt_torque_level`; a windowed run's from its first window)
     "torque_density_Nm",
-    # the DE searches made again at the same bounds with other random streams (`seed.search`)
+    # the DE searches made with other random streams at the same bounds (`seed.search`: the second one made on
+    # every arc, `SEARCH_STREAMS_ALWAYS`, counts)
     "seed_restarts",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
