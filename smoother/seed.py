@@ -391,7 +391,7 @@ def rate_reach_deg_s(settings: SeedSettings) -> float:
 
 def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
            sigma: float | None = None, streams: int = SEARCH_STREAMS,
-           always: int = SEARCH_STREAMS_ALWAYS) -> SeedResult:
+           always: int | None = None) -> SeedResult:
     """`search_once` with ``always`` random streams, the best fit kept; where even that does not fit the
     sub-arc, again with other streams and wider bounds.
 
@@ -413,7 +413,7 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     """
     sigma = float(sigma if sigma is not None else (arc.sigma or noise_sigma_from_data(arc)))
     streams = max(1, streams)
-    always = min(max(1, always), streams)
+    always = min(max(1, SEARCH_STREAMS_ALWAYS if always is None else always), streams)
     sd = search_once(arc, inertia, settings, progress, sigma=sigma)
     wall, evals, notes, widenings, restarts = sd.wall_s, sd.evaluations, [], 0, 0
     best = sd

@@ -249,16 +249,21 @@ def _sweep_case(tmp_path, sweep, pick):
 
 
 @pytest.mark.slow
-def test_a_search_whose_candidates_are_one_wrong_valley_is_done_again(tmp_path):
+def test_a_search_whose_candidates_are_one_wrong_valley_is_done_again(tmp_path, monkeypatch):
     """The first hour of the 6-h 12U arc of docs/design/specs/long-12u-6h.toml (1.35 deg/s, a ±50 % dipole).
 
     The DE search's ten polished candidates lie 97-125 deg from the truth along one valley of its 2-min
     sub-arc; every start reached the same 240-s fit and was abandoned at 1920 s, and the arc was rejected
     after nine starts.  Now the second start, reaching the first's 240-s fit, is dropped there and a longer
-    search finds the truth's basin.
+    search finds the truth's basin.  The two searches made on every arc since c97efaf avoid that valley here
+    (the second stream's seed fits the sub-arc better, 0.904 against 1.01 sigma, and no start repeats another's
+    fit), so the test makes one (`seed.SEARCH_STREAMS_ALWAYS` = 1) to reach the repeated fit.
     """
     from pathlib import Path
 
+    from smoother import seed as seedmod
+
+    monkeypatch.setattr(seedmod, "SEARCH_STREAMS_ALWAYS", 1)
     spec = Path(__file__).resolve().parents[1] / "docs" / "design" / "specs" / "long-12u-6h.toml"
     simulate_spec(spec, tmp_path / "case")
     case = load_case(tmp_path / "case" / "case.toml")
@@ -276,12 +281,17 @@ def test_a_search_whose_candidates_are_one_wrong_valley_is_done_again(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks(tmp_path):
+def test_a_rigid_stage_that_cannot_reach_its_span_falls_back_to_the_random_walks(tmp_path, monkeypatch):
     """Global-convergence draw 18 (|ω| 0.65 deg/s, 1 h, model-consistent): its 480-s rigid stage stalls.
 
     Before the fallback every seed candidate was abandoned there (robust chi2/n 20-880) and the arc
-    rejected; with it the stage is re-solved with the random walks and the arc ends at the truth.
+    rejected; with it the stage is re-solved with the random walks and the arc ends at the truth.  The second
+    search made on every arc since c97efaf gives another start, from which no stage needs the fallback, so the
+    test makes one (`seed.SEARCH_STREAMS_ALWAYS` = 1) to reach the stalling stage.
     """
+    from smoother import seed as seedmod
+
+    monkeypatch.setattr(seedmod, "SEARCH_STREAMS_ALWAYS", 1)
     case, arc, truth = _global_convergence_draw(tmp_path, 18)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), case.settings["smoother"], case.settings["seed"])
     assert est.success, est.status
