@@ -365,6 +365,8 @@ def decode(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 #: A polished seed candidate whose RMS on the sub-arc exceeds this many reading sigmas is not worth a solve
 #: (right basins measured at 1.0-1.3 sigma, the flare case's defects included).
 SEED_RMS_HOPELESS = 4.0
+#: A search's best whose dipole has a component within this fraction of the bound presses against it.
+DIPOLE_BOUND_MARGIN = 0.01
 #: How many times `search` may double its rate bounds when nothing within them fits (5 -> 10 -> 20 deg/s).
 RATE_WIDENINGS = 2
 #: How many searches `search` makes at one rate bound, each with its own random stream, before it doubles the
@@ -404,9 +406,16 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     to ``streams`` searches at the bound (default `SEARCH_STREAMS`), and then with the bounds doubled (up to
     `RATE_WIDENINGS` times), as many again at each: a tumble faster than the bounds allow (a 1-h arc at
     12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from
-    the truth within 10) is found the second way, a needle the first missed the first way.  Beyond the
-    first ``always``, the first search that fits is kept; when none does, the best of those at the case's
-    bounds (a wider search's spurious fast fit is never kept).  The result's ``max_rate_deg_s`` is the
+    the truth within 10) is found the second way, a needle the first missed the first way.  A best that
+    fits only with a component of its dipole at the bound (`_at_dipole_bound`: a wrong basin bent by more
+    torque than the bound allows, as on holdout-defects draw 11 and varied-6u12u draw 5, 2.2-2.8 sigma
+    120-178 deg off, where a third stream fits within it at 1.0-1.3 sigma in the truth's basin) does not
+    end the search either: other streams at the case's bounds are searched until one fits with its dipole
+    within the bound, and the better fit of all is kept (the 1-h bench arc's best at the bound, 1.71 sigma
+    81 deg off, grows to the truth in the continuation; the third stream's within, 2.12 sigma 171 deg off,
+    does not).  Beyond the first ``always``, the first search that fits is kept (at the case's bounds, the
+    better one); when none does, the best of those at the case's bounds (a wider search's spurious fast
+    fit is never kept).  The result's ``max_rate_deg_s`` is the
     bound of the search kept, its wall and evaluations count every search, ``widenings`` the searches at
     wider bounds, ``restarts`` those with other streams (the deliberate ones included), ``notes`` tell
     what was done beyond the deliberate streams, and which of those was kept when it was not the first.
@@ -417,33 +426,49 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     sd = search_once(arc, inertia, settings, progress, sigma=sigma)
     wall, evals, notes, widenings, restarts = sd.wall_s, sd.evaluations, [], 0, 0
     best = sd
+    fits = lambda r: r.rms <= SEED_RMS_HOPELESS * sigma                             # noqa: E731
+    within = fits(sd) and not _at_dipole_bound(sd, settings)
     plan = [(level, stream) for level in range(RATE_WIDENINGS + 1) for stream in range(streams)][1:]
     for level, stream in plan:
         deliberate = level == 0 and stream < always
-        if best.rms <= SEED_RMS_HOPELESS * sigma and not deliberate:
+        if fits(best) and (within or level > 0) and not deliberate:
             break
         wide = dataclasses.replace(settings, max_rate_deg_s=settings.max_rate_deg_s * 2.0 ** level,
                                    seed=settings.seed + STREAM_STRIDE * stream)
         widenings, restarts = widenings + (level > 0), restarts + (stream > 0)
         if not deliberate:
+            why = (f"only with its dipole at the bound ({settings.max_dipole_Am2:g} A m^2 a component)"
+                   if fits(best) else "")
             notes.append(f"the search's best fits its {best.covered_s:.0f}-s sub-arc at {best.rms / sigma:.3g} "
-                         f"sigma RMS: searching again, rates up to {wide.max_rate_deg_s:g} deg/s a component"
-                         + (f", random stream {stream + 1}" if stream else ""))
+                         f"sigma RMS{' ' + why if why else ''}: searching again, rates up to "
+                         f"{wide.max_rate_deg_s:g} deg/s a component" + (f", random stream {stream + 1}" if stream else ""))
         other = search_once(arc, inertia, wide, progress, sigma=sigma)
         wall, evals = wall + other.wall_s, evals + other.evaluations
+        within = within or (level == 0 and fits(other) and not _at_dipole_bound(other, settings))
         if deliberate:
             if other.rms < best.rms:
                 notes.append(f"random stream {stream + 1} of the {always} made on every arc fits the "
                              f"{other.covered_s:.0f}-s sub-arc better than the first ({other.rms / sigma:.3g} "
                              f"against {best.rms / sigma:.3g} sigma RMS): kept")
                 best = other
-        elif other.rms <= SEED_RMS_HOPELESS * sigma:
+        elif fits(other) and (not fits(best) or other.rms < best.rms):
             best = other
             notes.append(f"that search fits it at {other.rms / sigma:.3g} sigma RMS: kept")
+        elif fits(other):
+            notes.append(f"that search fits it at {other.rms / sigma:.3g} sigma RMS, its dipole within the bound; "
+                         f"the better fit before it kept")
         elif level == 0 and other.rms < best.rms:
             best = other
     return dataclasses.replace(best, wall_s=wall, evaluations=evals, notes=notes, widenings=widenings,
                                restarts=restarts)
+
+
+def _at_dipole_bound(result: SeedResult, settings: SeedSettings) -> bool:
+    """Whether the best candidate of a search presses a component of its dipole against the bound (within
+    `DIPOLE_BOUND_MARGIN` of it: the polish's projected steps leave a pressed component a little inside,
+    varied-6u12u draw 5's at 0.9988 of it)."""
+    bound = settings.max_dipole_Am2
+    return bound > 0 and bool(np.max(np.abs(result.m_body_Am2)) >= (1.0 - DIPOLE_BOUND_MARGIN) * bound)
 
 
 def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None,
@@ -454,8 +479,9 @@ def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress
        short enough that the dipole torque has not yet acted much and the
        cost's local minima in rate are wide apart.
     2. The best ``candidates`` distinct members are polished together by
-       batched Levenberg-Marquardt with the dipole freed (9-D) on the same
-       sub-arc, and returned best first.  Growing the arc is left to the
+       batched Levenberg-Marquardt with the dipole freed (9-D, within
+       ``max_dipole_Am2`` a component) on the same sub-arc, and returned best
+       first.  Growing the arc is left to the
        multiple-shooting solver (`smoother.continuation`): single shooting
        lost the basin when the arc was doubled, multiple shooting did not.
 
@@ -504,8 +530,7 @@ def search_once(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress
         if len(keep) >= settings.candidates:
             break
     z = np.concatenate([pop[keep], np.zeros((len(keep), 3))], axis=1)
-    z, c = polish(z, sub, prop, inertia, iterations=20, sigma=sigma)
-    z[:, 6:9] = np.clip(z[:, 6:9], -settings.max_dipole_Am2, settings.max_dipole_Am2)
+    z, c = polish(z, sub, prop, inertia, iterations=20, sigma=sigma, max_dipole_Am2=settings.max_dipole_Am2)
     n_eval += 21 * len(z) * 10
     order = np.argsort(c)
     z, c = _distinct_polished(z[order], c[order])
@@ -571,16 +596,22 @@ def _residuals(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia,
 
 
 def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, iterations: int = 25,
-           fd_step: np.ndarray | None = None, sigma: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+           fd_step: np.ndarray | None = None, sigma: float | None = None,
+           max_dipole_Am2: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Batched Levenberg-Marquardt on the variable-projection residuals of many candidates at once.
 
     z (K, 9) -> (polished z (K, 9), residual sums of squares (K,)).  The
     Jacobian is a forward difference; all K x 10 trajectories are propagated
     in one vectorised call, so polishing 16 candidates costs about as much as
-    one DE generation of 160.
+    one DE generation of 160.  Every step is projected onto the dipole's bound
+    ``max_dipole_Am2`` per component, so that the sums are those of the
+    candidates returned: a wrong basin can fit a short sub-arc with a dipole
+    far beyond it (the 1-h bench arc: 1.1 sigma RMS 65 deg off, 32.5 once the
+    dipole was clipped to the bound afterwards, the best of its search).
     """
     z = np.array(z, dtype=float)
     K, d = z.shape
+    z[:, 6:9] = np.clip(z[:, 6:9], -max_dipole_Am2, max_dipole_Am2)
     h = np.array([1e-4] * 3 + [1e-3] * 3 + [1e-4] * (d - 6)) if fd_step is None else fd_step
     lam = np.full(K, 1e-2)
     r = _residuals(z, sub, prop, inertia, sigma)
@@ -595,6 +626,7 @@ def polish(z: np.ndarray, sub: Arc, prop: Propagation, inertia: dyn.Inertia, ite
         A = JtJ + lam[:, None, None] * (np.eye(d)[None] * np.maximum(diag, 1e-12)[:, :, None])
         delta = -np.linalg.solve(A, Jtr)[..., 0]
         z_new = z + delta
+        z_new[:, 6:9] = np.clip(z_new[:, 6:9], -max_dipole_Am2, max_dipole_Am2)
         r_new = _residuals(z_new, sub, prop, inertia, sigma)
         cost_new = np.sum(r_new * r_new, axis=1)
         better = cost_new < cost

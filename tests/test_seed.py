@@ -101,7 +101,7 @@ def test_a_tumble_beyond_the_rate_bounds_is_found_by_a_wider_search_and_others_a
     and finds the truth's basin.  The flare case, whose first search's best fits its sub-arc better than
     the second stream's (`SEARCH_STREAMS_ALWAYS`), keeps the first, the same as `search_once`'s to the last
     bit.  (The tests' 0.64-deg/s short case is not: its
-    best fits at 23 sigma, and the wider search finds a better fit.)"""
+    first stream's best fits at 3.2 sigma, 116 deg off, and the second stream's at 1.0.)"""
     from smoother.case import load_case
     from smoother.pipeline import build_arc
     from smoother.seed import SEARCH_STREAMS, SEED_RMS_HOPELESS, search, search_once
@@ -215,3 +215,42 @@ def test_the_outlier_aware_fit_leaves_a_smooth_misfit_alone_and_takes_a_gross_ou
     res = _clipped_fit(spiky[None], arc, sigma)[2][0]
     plain_res = _clipped_fit(spiky[None], arc, None)[2][0]
     assert np.sum(np.abs(res) < np.abs(plain_res) - 1e-9) <= int(SEED_CLIP_FRACTION * n) + 1
+
+
+def test_the_searchs_candidates_are_ranked_by_their_own_fits_within_the_dipole_bound(short_case):
+    """The polish frees the dipole; a wrong basin can fit the 2-min sub-arc only with a dipole far beyond the
+    search's bound (the 1-h bench arc: 1.1 sigma RMS 65 deg off, 32.5 sigma once clipped to the bound after
+    the polish, yet ranked first by its unclipped fit).  Every step of the polish is projected onto the bound,
+    so the candidates returned lie within it, best first by their own fits, the first's being the result's."""
+    from smoother import seed as sd
+    from smoother.settings import SeedSettings
+
+    case, arc, _ = short_case
+    inertia, settings = dyn.Inertia(case.inertia_kg_m2), SeedSettings()
+    found = sd.search_once(arc, inertia, settings, sigma=1.0)
+    sub = arc.slice(arc.t_s[0], arc.t_s[0] + settings.subarc_s)
+    r = sd._residuals(found.candidates, sub, sd.step_grid(sub, settings.step_s), inertia, 1.0)
+    sums = np.sum(r * r, axis=1)
+    assert np.all(np.abs(found.candidates[:, 6:9]) <= settings.max_dipole_Am2)
+    assert np.all(np.diff(sums) >= -1e-9 * sums[1:]), sums
+    assert np.isclose(found.rms, np.sqrt(sums[0] / sub.n), rtol=1e-9)
+
+
+def test_a_best_fit_that_presses_the_dipole_bound_does_not_end_the_search(tmp_path):
+    """Holdout-defects draw 11 (a 1-h arc at 1.39 deg/s, all axes at 2 Hz, outliers of 408 sigma): both
+    streams made on every arc land 115-135 deg off, fitting the 120-s sub-arc within `SEED_RMS_HOPELESS`
+    only with a dipole component at the search's bound (a wrong basin bent by more torque than the bound
+    allows); `search` makes a third stream, which fits with its dipole within the bound in the truth's
+    basin, and keeps it."""
+    from smoother.seed import SEED_RMS_HOPELESS, _at_dipole_bound, noise_sigma_from_data, search
+    from test_smoother import _sweep_case
+
+    case, arc, truth = _sweep_case(tmp_path, "holdout-defects", lambda t: t.draw == 11 and t.replicate == 0)
+    inertia, settings = dyn.Inertia(case.inertia_kg_m2), case.settings["seed"]
+    pair = search(arc, inertia, settings, streams=2)
+    assert pair.rms < SEED_RMS_HOPELESS * noise_sigma_from_data(arc) and _at_dipole_bound(pair, settings)
+    assert np.degrees(att.error_angle_rad(pair.x0[:4], truth.q[0])) > 90.0
+    found = search(arc, inertia, settings)
+    assert found.restarts == 2 and found.widenings == 0 and not _at_dipole_bound(found, settings)
+    assert "only with its dipole at the bound" in found.notes[0] and found.notes[-1].endswith("kept")
+    assert np.degrees(att.error_angle_rad(found.x0[:4], truth.q[0])) < 5.0
