@@ -408,7 +408,7 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
     12 deg/s, 6, -4 and 9 a component: 577 sigma within the default 5 deg/s, 0.92 sigma and 0.24 deg from
     the truth within 10) is found the second way, a needle the first missed the first way.  A best that
     fits only with a component of its dipole at the bound (`_at_dipole_bound`: a wrong basin bent by more
-    torque than the bound allows, as on holdout-defects draw 11 and varied-6u12u draw 5, 2.2-2.8 sigma
+    torque than the bound allows, as on holdout-defects draw 11 and varied-6u12u draw 5, 2.2-3.0 sigma
     120-178 deg off, where a third stream fits within it at 1.0-1.3 sigma in the truth's basin) does not
     end the search either: other streams at the case's bounds are searched until one fits with its dipole
     within the bound, and the better fit of all is kept (the 1-h bench arc's best at the bound, 1.71 sigma

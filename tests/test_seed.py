@@ -238,7 +238,7 @@ def test_the_searchs_candidates_are_ranked_by_their_own_fits_within_the_dipole_b
 
 def test_a_best_fit_that_presses_the_dipole_bound_does_not_end_the_search(tmp_path):
     """Holdout-defects draw 11 (a 1-h arc at 1.39 deg/s, all axes at 2 Hz, outliers of 408 sigma): both
-    streams made on every arc land 115-135 deg off, fitting the 120-s sub-arc within `SEED_RMS_HOPELESS`
+    streams made on every arc land 120-135 deg off, fitting the 120-s sub-arc within `SEED_RMS_HOPELESS`
     only with a dipole component at the search's bound (a wrong basin bent by more torque than the bound
     allows); `search` makes a third stream, which fits with its dipole within the bound in the truth's
     basin, and keeps it."""
