@@ -437,11 +437,11 @@ def search(arc: Arc, inertia: dyn.Inertia, settings: SeedSettings, progress=None
                                    seed=settings.seed + STREAM_STRIDE * stream)
         widenings, restarts = widenings + (level > 0), restarts + (stream > 0)
         if not deliberate:
-            why = (f"only with its dipole at the bound ({settings.max_dipole_Am2:g} A m^2 a component)"
+            why = (f" only with its dipole at the bound ({settings.max_dipole_Am2:g} A m^2 a component)"
                    if fits(best) else "")
             notes.append(f"the search's best fits its {best.covered_s:.0f}-s sub-arc at {best.rms / sigma:.3g} "
-                         f"sigma RMS{' ' + why if why else ''}: searching again, rates up to "
-                         f"{wide.max_rate_deg_s:g} deg/s a component" + (f", random stream {stream + 1}" if stream else ""))
+                         f"sigma RMS{why}: searching again, rates up to {wide.max_rate_deg_s:g} deg/s a component"
+                         + (f", random stream {stream + 1}" if stream else ""))
         other = search_once(arc, inertia, wide, progress, sigma=sigma)
         wall, evals = wall + other.wall_s, evals + other.evaluations
         within = within or (level == 0 and fits(other) and not _at_dipole_bound(other, settings))

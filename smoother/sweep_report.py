@@ -44,6 +44,8 @@ __all__ = ["make_sweep_report", "is_sweep_path", "read_results", "summarise", "S
 
 #: The convergence criterion of the table's ``converged_1deg`` column (evaluate.Errors), deg.
 CONVERGED_DEG = 1.0
+#: What the figures' converged fraction counts (the column is the largest error's, not the RMS's).
+CONVERGED_LABEL = f"converged (largest error < {CONVERGED_DEG:g} deg)"
 #: Error columns summarised per point and method: (column, label, unit, take the absolute value).
 SUMMARY_METRICS = (
     ("att_rms_deg", "attitude error RMS", "deg", False),
@@ -301,7 +303,7 @@ def _fig_parameter(page: _Page, p: dict) -> None:
         c = _color(m)
         ax_e.fill_between(x, lo, hi, color=c, alpha=0.15, linewidth=0)
         ax_e.plot(x, med, "o-", color=c, label=f"{m}: median, 5-95 % band")
-        ax_c.plot(x, conv, "o-", color=c, label=f"{m}: converged (largest error < {CONVERGED_DEG:g} deg)")
+        ax_c.plot(x, conv, "o-", color=c, label=f"{m}: {CONVERGED_LABEL}")
         ax_c.plot(x, acc, "s--", color=c, alpha=0.6, markerfacecolor="none", label=f"{m}: accepted by the method")
     ax_e.set_yscale("log")
     ax_e.set_ylabel("attitude error RMS (deg)\naccepted runs")
@@ -374,7 +376,7 @@ def _fig_convergence(page: _Page, summary: list[dict]) -> None:
         x = np.arange(len(points)) + (j - (len(methods) - 1) / 2) * bw
         conv = [by_point.get(pt, {}).get("converged_fraction", math.nan) for pt in points]
         acc = [by_point.get(pt, {}).get("accepted_fraction", math.nan) for pt in points]
-        ax.bar(x, conv, bw * 0.95, color=_color(m), label=f"{m}: converged (largest error < {CONVERGED_DEG:g} deg)")
+        ax.bar(x, conv, bw * 0.95, color=_color(m), label=f"{m}: {CONVERGED_LABEL}")
         ax.bar(x, acc, bw * 0.95, fill=False, edgecolor=_color(m), linestyle="--", linewidth=1.0,
                label=f"{m}: accepted")
     first = {s["point"]: s for s in summary}
