@@ -25,10 +25,10 @@ from . import attitude as att
 from . import dynamics as dyn
 from .arc import Arc
 from .errors import SmootherError
+from .covariance import covariance_root, linearisation, slot_covariances, _theta_map, to_estimate, _z0_map
 from .nlp import (
-    choose_model, covariance_root, FE_SCALE_NT, Initial, initial_from, knot_times, linearisation, make_layout,
-    make_model, nodes_from_track, _p_slice, Prior, propagate_nodes, _run_solver, slot_covariances, Solution,
-    solve, stage_dipole, _theta_map, to_estimate, Track, with_step_for, _z0_map,
+    choose_model, FE_SCALE_NT, Initial, initial_from, knot_times, make_layout, make_model, nodes_from_track,
+    _p_slice, Prior, propagate_nodes, _run_solver, Solution, solve, stage_dipole, Track, with_step_for,
 )
 from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG, weak_axis
 from .results import Estimate
@@ -953,7 +953,7 @@ def reading_sigma(arc: Arc) -> tuple[float, str]:
 
 def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", correlation_s: float = 0.0) -> Estimate:
     """The `Estimate` of a found solution, with its trust status and post-fit noise level; ``correlation_s``
-    the ``residual_correlation_s`` of its covariances (`nlp.to_estimate`)."""
+    the ``residual_correlation_s`` of its covariances (`covariance.to_estimate`)."""
     sol = found.solution
     status = sol.status if found.accepted else f"rejected ({sol.status}, robust chi2/n = {found.chi2_robust:.3g})"
     amb = found.stats.get("ambiguity")
@@ -1092,7 +1092,7 @@ TORQUE_EVIDENCE_MIN = 10.0
 
 def log_evidence(sol: Solution) -> float:
     """The Laplace approximation of log p(readings | the priors' levels), up to a constant they do not change:
-    -cost - log det(N)/2, N the Gauss-Newton information in the free unknowns (`nlp.linearisation`: the
+    -cost - log det(N)/2, N the Gauss-Newton information in the free unknowns (`covariance.linearisation`: the
     first state, k, offsets, dipole, torques, ... with the nodes eliminated by the dynamics).  Every prior is on
     unknowns scaled by their sigma (a torque is ``prior_tau`` times a unit unknown), so a level changes the
     cost and N and not the priors' own normalisation.  -inf where N is not positive definite."""

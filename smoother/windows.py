@@ -14,7 +14,7 @@ before.  Per segment:
    its new span from the filter run on from the last window's end,
    `smoother.filter_track`, or in stages when that start fails) and carries the
    *filtered* arrival cost of the last at its start
-   (`nlp.arrival_prior`: the information of the readings before the
+   (`covariance.arrival_prior`: the information of the readings before the
    start only, so the overlap is not counted twice);
 3. a window whose solve fails, whose robust chi-square jumps, or whose start
    disagrees with the prediction (arrival-cost residual beyond its chi-square
@@ -52,6 +52,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from . import attitude as att
+from . import covariance
 from . import dynamics as dyn
 from . import nlp
 from . import smoother as sm
@@ -249,10 +250,10 @@ def rebuild_solution(r: WindowResult, arc: Arc, inertia: dyn.Inertia, settings: 
 
 
 def _result(w: Window, sol: nlp.Solution, sub: Arc, sigma: float, accepted: bool, record: dict) -> WindowResult:
-    # the model's covariance: the sandwich for correlated residuals (`nlp.correlated_residuals_root`, single
+    # the model's covariance: the sandwich for correlated residuals (`covariance.correlated_residuals_root`, single
     # arcs) costs ~N r² per window (0.9 s on a 1-h arc with r = 1114 free unknowns; scaled to a 5400-s window's
     # readings and unknowns, ~3 s each, ~55 s on the 24-h case: an estimate, not measured)
-    est = nlp.to_estimate(sol, sub, sigma, "smoother", {})
+    est = covariance.to_estimate(sol, sub, sigma, "smoother", {})
     return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
@@ -296,7 +297,7 @@ def _from_scratch(sub: Arc, w: Window, inertia, settings, seed_settings, sigma, 
 
 def _arrival_chi2(sol: nlp.Solution, prior: nlp.Prior) -> tuple[float, int]:
     """The arrival-cost residual ‖R (z0 − mean)‖² of a solved window and its degrees of freedom."""
-    A = nlp._z0_map(sol, float(sol.layout.node_t_s[0]))
+    A = covariance._z0_map(sol, float(sol.layout.node_t_s[0]))
     z = A @ sol.w_opt
     r = prior.sqrt_info @ (z - prior.mean)
     return float(r @ r), int(np.sum(np.any(prior.sqrt_info != 0, axis=1)))
@@ -318,7 +319,7 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
 
     ``seed_result``: the DE search of this window's readings, if already run (a fresh start uses it);
     ``found``: its `smoother.find_solution`, if already run.  ``ahead``: the next window, when it follows
-    this one: its arrival cost (`nlp.arrival_prior`), after this window's covariances, and its filter's
+    this one: its arrival cost (`covariance.arrival_prior`), after this window's covariances, and its filter's
     warm start (`smoother.filter_track`), in a second thread beside them (`_beside`), both kept on the
     solution.
     """
@@ -333,7 +334,7 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
                                                    seed_result=seed_result, found=found)
         record.update(start="DE seed", **info)
     else:
-        prior, _ = nlp.arrival_prior(prev, w.start_s)
+        prior, _ = covariance.arrival_prior(prev, w.start_s)
         settings = _warm_settings(settings, prev)
         record["max_step_s"] = settings.max_step_s
         layout = _layout(sub, w, settings)
@@ -403,7 +404,7 @@ def solve_window(arc: Arc, w: Window, prev: nlp.Solution | None, prev_chi2: floa
     if accepted and ahead is not None:
         def estimate_and_arrival():
             r = _result(w, sol, sub, sigma, True, record)
-            nlp.arrival_prior(sol, ahead.start_s)
+            covariance.arrival_prior(sol, ahead.start_s)
             return r
 
         return sol, _beside(estimate_and_arrival, lambda: sm.filter_track(
@@ -439,7 +440,7 @@ def _beside(main, other, sol: nlp.Solution):
         return out
     from concurrent.futures import ThreadPoolExecutor
 
-    nlp.covariance_root(sol)
+    covariance.covariance_root(sol)
     if not _HELPER:
         _HELPER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="smoother-window"))
     job = _HELPER[0].submit(other)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from smoother import attitude as att
+from smoother import covariance
 from smoother import dynamics as dyn
 from smoother import nlp
 from smoother import smoother as sm
@@ -591,7 +592,7 @@ def test_the_field_error_level_step_is_the_posteriors_second_moment(short_case):
     dense covariance; on an arc without field error and a 30-nT prior it stays below the prior (the readings
     shrink it a little where they resolve it), so nothing is raised."""
     _, settings, sol = _field_solution(short_case)
-    cov, iF = nlp.covariance(sol), sol.problem.index["F"]
+    cov, iF = covariance.covariance(sol), sol.problem.index["F"]
     tr = np.diag(cov[iF, iF]).reshape(-1, 3).sum(axis=1) * nlp.FE_SCALE_NT ** 2
     expected = np.sqrt(np.mean(np.sum(sol.f_knots ** 2, axis=1) + tr))
     assert sm.field_error_level(sol) == pytest.approx(expected, rel=1e-9)
@@ -621,8 +622,8 @@ def test_a_resolved_larger_field_error_raises_the_level_once_and_re_solves(short
         # a step beyond the cap is warned: a field that disturbed is rare, a fit that slid is not
         warned = [w for w in out.stats.get("warnings", []) if "asks for" in w]
         assert len(warned) == (step > sm.FIELD_LEVEL_MAX * settings.field_error_nT)
-        before = nlp.to_estimate(sol, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
-        after = nlp.to_estimate(out.solution, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
+        before = covariance.to_estimate(sol, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
+        after = covariance.to_estimate(out.solution, sub, 1.0, "smoother", {}).field_error_gcrf_nT.sigma
         assert np.all(after > before)
     # off: untouched
     found = sm.Found(solution=sol, chi2_robust=1.0, accepted=True, stats={"events": []})
@@ -682,7 +683,7 @@ def test_the_torque_density_is_raised_while_the_evidence_rises(short_case, monke
     assert out.stats["solve_s"] == pytest.approx(100.0 + rec["solve_s"])
     assert "process torque's density raised from 2e-07 to 2e-06" in out.stats["events"][-1]
     iT = sol.problem.index["T"]
-    widened = [np.sqrt(np.diag(nlp.covariance(s))[iT]) * float(s.p_val[nlp._p_slice(s.problem, "prior_tau")][0])
+    widened = [np.sqrt(np.diag(covariance.covariance(s))[iT]) * float(s.p_val[nlp._p_slice(s.problem, "prior_tau")][0])
                for s in (sol, out.solution)]
     assert np.median(widened[1] / widened[0]) > 2.0
     # off: untouched

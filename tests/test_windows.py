@@ -2,7 +2,7 @@
 
 The central check (issue: "a wrong arrival cost makes a moving-horizon
 estimator worse than a Kalman filter"): on a model-consistent arc, windows
-chained by `nlp.arrival_prior` end with exactly the batch solution of the
+chained by `covariance.arrival_prior` end with exactly the batch solution of the
 whole span (the last window holds all the information), and every earlier
 window differs from the batch solution by less than its own 1-sigma.
 """
@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from smoother import attitude as att
+from smoother import covariance
 from smoother import dynamics as dyn
 from smoother import nlp
 from smoother import smoother as sm
@@ -68,7 +69,7 @@ def test_sqrt_information_is_a_pseudo_inverse_factor():
     rng = np.random.default_rng(3)
     A = rng.normal(size=(14, 13)) * np.logspace(-6, 1, 14)[:, None]      # rank 13, wildly scaled
     cov = A @ A.T
-    R = nlp.sqrt_information(cov)
+    R = covariance.sqrt_information(cov)
     assert R.shape == (14, 14) and np.sum(np.any(R != 0, axis=1)) == 13
     # on the range of cov, RᵀR inverts it
     x = A @ rng.normal(size=13)
@@ -87,7 +88,7 @@ def _chain(arc, truth, inertia, settings, ws, dipole="constant"):
             sol = nlp.solve(sub, inertia, settings, model, _truth_initial(sub, truth, layout, model), 1.0,
                             layout=layout)
         else:
-            prior, _ = nlp.arrival_prior(prev, w.start_s)
+            prior, _ = covariance.arrival_prior(prev, w.start_s)
             init = nlp.initial_from(prev, layout, model, arc, inertia, settings.max_step_s)
             sol = nlp.solve(sub, inertia, settings, model, init, 1.0, prior=prior, layout=layout)
         assert sol.success, sol.status
@@ -96,7 +97,7 @@ def _chain(arc, truth, inertia, settings, ws, dipole="constant"):
     layout = nlp.make_layout(arc.t_s, INTERVAL_S, settings.max_step_s)
     model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], dipole)
     batch = nlp.solve(arc, inertia, settings, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
-    return results, nlp.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
+    return results, covariance.to_estimate(batch, arc, 1.0, "smoother", {}), batch, prev
 
 
 @pytest.mark.parametrize("panels", ["off", "on"], ids=["walk", "with-panel-faces"])
@@ -153,7 +154,7 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     assert track.t_s[0] == pytest.approx(t_e) and track.t_s[-1] == pytest.approx(w1.stop_s)
     # it starts where the solution ends, with its covariance: within the solution's sigma there (after the
     # first update), and follows the truth within three of them (the faces are barely seen in 10 min: ~1 deg)
-    sig_end = np.sqrt(np.trace(nlp.to_estimate(sol, sub, 1.0, "smoother", {}).cov_att_rad2[-1]))
+    sig_end = np.sqrt(np.trace(covariance.to_estimate(sol, sub, 1.0, "smoother", {}).cov_att_rad2[-1]))
     assert att.error_angle_rad(track.x[0, :4], sol.x_nodes[-1, :4]) < sig_end
     idx = np.searchsorted(truth.t_s, track.t_s - 1e-6)
     err = att.error_angle_rad(track.x[:, :4], truth.q[idx])
@@ -162,7 +163,7 @@ def test_the_filter_run_on_from_a_window_tracks_the_truth_and_warm_starts_the_ne
     assert np.max(bias_err) < 60.0, np.max(bias_err, axis=0)     # the filter lets it walk (5 nT/√s)
     sub1 = arc.slice(w1.start_s, w1.stop_s)
     lay1, mod1 = wn._layout(sub1, w1, settings), wn._model(w1, settings, "constant")
-    prior, _ = nlp.arrival_prior(sol, w1.start_s)
+    prior, _ = covariance.arrival_prior(sol, w1.start_s)
     init = nlp.initial_from(sol, lay1, mod1, arc, inertia, settings.max_step_s, track=track)
     sol1 = nlp.solve(sub1, inertia, settings, mod1, init, 1.0, prior=prior, layout=lay1)
     assert sol1.success and sol1.iterations <= 15, (sol1.status, sol1.iterations)
@@ -179,9 +180,9 @@ def test_a_smoothed_prior_would_be_overconfident(arc_20min):
     sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
                     1.0, layout=layout)
     t_next = w.start_s + ws.length_s - ws.overlap_s
-    _, cov_f = nlp.arrival_prior(sol, t_next)
-    A = nlp._z0_map(sol, t_next)
-    cov_s = A @ nlp.covariance(sol) @ A.T
+    _, cov_f = covariance.arrival_prior(sol, t_next)
+    A = covariance._z0_map(sol, t_next)
+    cov_s = A @ covariance.covariance(sol) @ A.T
     # k and the dipole: the filtered variance (readings before t_next only) exceeds the smoothed one
     assert cov_f[7, 7] > 2.0 * cov_s[7, 7]
     assert np.all(np.diag(cov_f)[11:] > np.diag(cov_s)[11:])
