@@ -194,6 +194,36 @@ class SensorSpec:
 
 
 @dataclass(frozen=True)
+class SensingSpec:
+    """Table ``[sensing]``: sensing axes that depart from the interface's model, a defect no estimator models.
+
+    The interface's readings are ``k ((A B)[axis] + ΔB[axis])``: one scale for the three axes, each along
+    its body axis.  An uncalibrated three-axis magnetometer has a gain of its own per axis and axes a little
+    off orthogonal; here axis a reads ``k (1 + g_a) (s_a · A B) + k ΔB[a]``, g_a Gaussian of ``gain_error``
+    and s_a the unit vector of body axis a tilted by small angles about the two other axes, each Gaussian
+    of ``misalignment_deg`` (so the axes are no longer orthogonal).  Both zero by default: the readings are
+    the interface's, and the case's files the same bytes as without the table.
+    """
+
+    gain_error: float = _f(0.0, "1-sigma of each axis's relative gain error g_a (axis a's scale k (1 + g_a))",
+                           minimum=0.0)
+    misalignment_deg: float = _f(0.0, "1-sigma of each of the two small tilt angles of each sensing axis off "
+                                 "its body axis, deg", minimum=0.0)
+
+    def matrix(self, rng: np.random.Generator) -> np.ndarray | None:
+        """The sensing matrix (3, 3): row a is (1 + g_a) s_a; None when both defects are zero (no draw)."""
+        if self.gain_error == 0.0 and self.misalignment_deg == 0.0:
+            return None
+        gains = 1.0 + self.gain_error * rng.standard_normal(3)
+        tilts = np.deg2rad(self.misalignment_deg) * rng.standard_normal((3, 2))
+        rows = np.eye(3)
+        for a in range(3):
+            others = [b for b in range(3) if b != a]
+            rows[a, others] += tilts[a]
+        return gains[:, None] * rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
 class BiasDriftSpec:
     """Table ``[bias_drift]``: a slowly varying bias added to ``sensor.bias_nT``."""
 
@@ -309,7 +339,7 @@ class DynamicsSpec:
 #: Spec table name -> dataclass (the top-level keys are `RunSpec`).
 SPEC_TABLES: dict[str, type] = {
     "orbit": OrbitSpec, "spacecraft": SpacecraftSpec, "initial": InitialSpec, "sensor": SensorSpec,
-    "bias_drift": BiasDriftSpec, "dipole": DipoleSpec, "disturbance": DisturbanceSpec,
+    "sensing": SensingSpec, "bias_drift": BiasDriftSpec, "dipole": DipoleSpec, "disturbance": DisturbanceSpec,
     "field_error": FieldErrorSpec, "measurement": MeasurementSpec, "flare": FlareSpec, "dynamics": DynamicsSpec,
 }
 
@@ -323,6 +353,7 @@ class Spec:
     spacecraft: SpacecraftSpec = field(default_factory=SpacecraftSpec)
     initial: InitialSpec = field(default_factory=InitialSpec)
     sensor: SensorSpec = field(default_factory=SensorSpec)
+    sensing: SensingSpec = field(default_factory=SensingSpec)
     bias_drift: BiasDriftSpec = field(default_factory=BiasDriftSpec)
     dipole: DipoleSpec = field(default_factory=DipoleSpec)
     disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
@@ -488,7 +519,8 @@ def reepoch_tle(line1: str, line2: str, epoch_utc) -> ReepochedTle:
 
 
 #: Named random streams: each defect draws from its own, so switching one off leaves the others unchanged.
-_STREAMS = ("initial", "noise", "jitter", "gaps", "outliers", "bias", "dipole", "disturbance", "field", "flare")
+_STREAMS = ("initial", "noise", "jitter", "gaps", "outliers", "bias", "dipole", "disturbance", "field", "flare",
+            "sensing")
 
 
 def _rng(seed: int, stream: str) -> np.random.Generator:
@@ -979,7 +1011,12 @@ def simulate(spec: Spec, out_dir: str | Path | None = None) -> SimulationResult:
     onehot[np.arange(n), axis] = 1.0
     bias0 = np.asarray(sensor.bias_nT, dtype=float)
     bias_true = bias0 + drift_spline(t_true)
-    value_clean = np.asarray(dyn.reading(x_true[:, :4], b_true, onehot, sensor.k, bias_true), dtype=float)
+    sensing = spec.sensing.matrix(_rng(seed, "sensing"))
+    if sensing is None:
+        value_clean = np.asarray(dyn.reading(x_true[:, :4], b_true, onehot, sensor.k, bias_true), dtype=float)
+    else:   # axis a's reading k ((1 + g_a) s_a · A B + ΔB[a]): the field along the tilted row, the bias as before
+        value_clean = (np.asarray(dyn.reading(x_true[:, :4], b_true, sensing[axis], sensor.k, np.zeros(3)), dtype=float)
+                       + sensor.k * bias_true[np.arange(n), axis])
     outlier = np.zeros(n)
     if sensor.outlier_fraction > 0:
         rng_o = _rng(seed, "outliers")
@@ -1013,6 +1050,13 @@ def simulate(spec: Spec, out_dir: str | Path | None = None) -> SimulationResult:
     stats = _stats(spec, x_true, x0, dipole_rec, bias_rec - bias0, db_grid, grid, duration, gap_spans, n, outlier,
                    istats, reep, fe)
     stats.update(dipole_info=dipole_info, bias_drift_info=drift_info)
+    if sensing is not None:
+        norms = np.linalg.norm(sensing, axis=1)
+        stats["sensing_info"] = {
+            "gains": norms.tolist(),
+            "axes_body": (sensing / norms[:, None]).tolist(),
+            "tilt_deg": np.rad2deg(np.arccos(np.clip(np.diag(sensing) / norms, -1.0, 1.0))).tolist(),
+        }
     case = _case_dict(spec, tle, note, reep, x0, stats, counts is not None)
     timings["total_s"] = time.perf_counter() - clock
     stats["timings"] = timings
@@ -1084,12 +1128,15 @@ def _case_dict(spec: Spec, tle: Tle, note: str, reep, x0, stats, with_counts: bo
         truth["orbit"] = {"source_tle": [reep.source_line1, reep.source_line2], "reepoch_days": reep.dt_days,
                           "raan_rate_deg_day": reep.rates.raan_deg_day, "argp_rate_deg_day": reep.rates.argp_deg_day,
                           "mean_anomaly_rate_deg_day": reep.rates.mean_anomaly_deg_day}
-    realised = {k: v for k, v in stats.items() if k not in ("timings", "dipole_info", "bias_drift_info")}
+    realised = {k: v for k, v in stats.items()
+                if k not in ("timings", "dipole_info", "bias_drift_info", "sensing_info")}
     truth["realised"] = realised
     for name in ("sensor", "bias_drift", "dipole", "disturbance", "field_error", "flare", "dynamics"):
         truth[name] = _toml_ready(dataclasses.asdict(getattr(spec, name)))
     truth["dipole_realised"] = _toml_ready(stats.get("dipole_info", {}))
     truth["bias_drift_realised"] = _toml_ready(stats.get("bias_drift_info", {}))
+    if "sensing_info" in stats:       # only with the defect: without it the case's files are as before
+        truth["sensing"] = _toml_ready({**dataclasses.asdict(spec.sensing), **stats["sensing_info"]})
     case["truth"] = truth
     return case
 

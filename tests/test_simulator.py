@@ -87,6 +87,32 @@ def test_readings_recomputed_from_the_files_leave_exactly_the_noise(tmp_path):
     assert np.ptp(truth.bias_nT[:, 0]) > 1.0  # the drift is really there
 
 
+def test_sensing_axes_read_along_their_tilted_gained_rows_and_off_leave_the_files_as_they_were(tmp_path):
+    """[sensing]: axis a reads k ((1 + g_a) s_a · A B + ΔB[a]), the rows written to case.toml's [truth.sensing];
+    recomputed from the files the readings leave exactly the noise.  Zeros draw nothing: the same bytes."""
+    spec = CLEAN.replace(sensing={"gain_error": 0.02, "misalignment_deg": 1.0})
+    res = simulate(spec, tmp_path / "on")
+    tel = read_telemetry(tmp_path / "on" / "telemetry.csv")
+    truth = read_truth(tmp_path / "on" / "truth.csv", epoch0=res.epoch0)
+    case = load_case(tmp_path / "on" / "case.toml")
+    sensing = case.truth["sensing"]
+    T = np.asarray(sensing["gains"])[:, None] * np.asarray(sensing["axes_body"])
+    assert np.allclose(np.linalg.norm(sensing["axes_body"], axis=1), 1.0)
+    tilt = np.degrees(np.arccos(np.diag(np.asarray(sensing["axes_body"]))))
+    np.testing.assert_allclose(tilt, sensing["tilt_deg"], rtol=1e-9)
+    assert 0.1 < np.max(tilt) < 5.0 and 0.001 < np.max(np.abs(np.asarray(sensing["gains"]) - 1.0)) < 0.1
+    env = environment_at(case.tle, res.epoch0, truth.t_s)
+    b_body = np.asarray(att.rotate(truth.q, env.b_gcrf_nT))
+    ax = tel.axis
+    model = case.truth["k"] * (np.einsum("nj,nj->n", T[ax], b_body) + truth.bias_nT[np.arange(len(ax)), ax])
+    np.testing.assert_allclose(tel.value - model, res.noise, rtol=0, atol=1e-9 * np.abs(tel.value).max())
+    plain = simulate(CLEAN, tmp_path / "plain")
+    assert np.abs(res.value_clean - plain.value_clean).max() > 10.0 * case.truth["noise_sigma"]
+    simulate(CLEAN.replace(sensing={"gain_error": 0.0, "misalignment_deg": 0.0}), tmp_path / "zero")
+    assert _bytes(tmp_path / "zero") == _bytes(tmp_path / "plain")
+    assert "sensing" not in load_case(tmp_path / "plain" / "case.toml").truth
+
+
 def test_field_error_reaches_the_readings_with_its_rms():
     spec = CLEAN.replace(field_error={"enabled": True, "rms_nT": 30.0})
     res = simulate(spec)
