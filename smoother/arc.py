@@ -32,6 +32,8 @@ class Arc:
       reading whose value changes fast noisier), or None: all 1
     - ``jitter_s`` the timing jitter the readings show (`jitter_estimate`), when it is weighted for, else None
     - ``sigma_white`` the readings' noise apart from the jitter, estimated with it (`with_jitter`), else None
+    - ``sensing`` (3, 3) the sensing matrix T the smoother fits its readings with (`sensing_rows`), where it
+      calibrated one (`smoother.adapt_sensing`), else None: the interface's one k along the body axes
     """
 
     epoch0: np.datetime64
@@ -47,6 +49,7 @@ class Arc:
     weight: np.ndarray | None = field(default=None, repr=False, compare=False)
     jitter_s: float | None = field(default=None, compare=False)
     sigma_white: float | None = field(default=None, compare=False)
+    sensing: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def n(self) -> int:
@@ -59,6 +62,11 @@ class Arc:
     def onehot(self) -> np.ndarray:
         """(N, 3) selector of the sampled axis."""
         return np.eye(3)[self.axis]
+
+    def sensing_rows(self) -> np.ndarray:
+        """(N, 3) the row of the sensing matrix T of each reading's axis: its reading is k (T[axis] · (A B + ΔB'))
+        (`sensing`); `onehot` where T is the interface's identity (``sensing`` None)."""
+        return self.onehot() if self.sensing is None else np.asarray(self.sensing, dtype=float)[self.axis]
 
     def slice(self, start_s: float, stop_s: float) -> "Arc":
         """The readings with ``start_s <= t_s <= stop_s`` (same epoch0)."""

@@ -542,19 +542,22 @@ def _dipole_with_faces(sol: Solution, root: np.ndarray, arc: Arc, t_s: np.ndarra
 
 
 def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict,
-                correlation_s: float = 0.0) -> Estimate:
+                correlation_s: float = 0.0, extra_root: np.ndarray | None = None) -> Estimate:
     """Turn a solution into an `Estimate` at every reading of the arc, with covariances.
 
     Every covariance is taken from the square root's rows (cov[I, J] = root[I] root[J]ᵀ): the
     dense n_w x n_w matrix is never formed (200 MB and ~0.7 s on a 1-h window).  ``correlation_s`` > 0:
     the root widened for the residuals' correlations up to that lag (`correlated_residuals_root`;
-    ``stats["covariance_widening"]`` its largest variance factor).
+    ``stats["covariance_widening"]`` its largest variance factor).  ``extra_root`` (n_w, c): columns added
+    to the root, the share of what the solution holds fixed (`sensing.consider_columns`).
     """
     root = covariance_root(sol)
     stats = dict(stats)
     if correlation_s > 0:
         root, widest = correlated_residuals_root(sol, arc, correlation_s, sigma)
         stats["covariance_widening"] = {"bandwidth_s": correlation_s, "largest_variance_factor": widest}
+    if extra_root is not None:
+        root = np.hstack([root, extra_root])
 
     def var(rows):                              # the variances of the unknowns ``rows``
         return np.sum(root[rows] ** 2, axis=-1)
@@ -579,6 +582,13 @@ def to_estimate(sol: Solution, arc: Arc, sigma: float, method: str, stats: dict,
     g_c = C_SCALE / sol.k
     g_k = -sol.c_knots.reshape(-1) * kref / sol.k ** 2                      # (3 nc,) in the order of ic
     sig_b = np.sqrt(np.sum((g_c * root[ic] + g_k[:, None] * root[ik][None, :]) ** 2, axis=1)).reshape(nc, 3)
+    if arc.sensing is not None:
+        # the offsets the solution holds are T⁻¹ of the axes' own (`Arc.sensing_rows`): ΔB = T c / k
+        T = np.asarray(arc.sensing, dtype=float)
+        bias = bias @ T.T
+        rows = np.einsum("ab,jbr->jar", T, g_c * root[ic].reshape(nc, 3, -1)) \
+            + (g_k.reshape(nc, 3) @ T.T)[:, :, None] * root[ik][None, None, :]
+        sig_b = np.sqrt(np.sum(rows ** 2, axis=2))
     bias_series = ParameterSeries(t_s=sol.model.bias_knots_s, value=bias, sigma=sig_b, constant=nc == 1)
     # how well k is told apart from the offsets (0.995 on a 300-s arc in a quick study): max |corr(k, c_j)|
     sd_k, sd_c = np.sqrt(max(var(ik), 1e-300)), np.sqrt(np.maximum(var(ic), 1e-300))

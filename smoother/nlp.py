@@ -1034,7 +1034,7 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     if np.any(~has):
         bs[~has] = arc.env_at(layout.slot_t_s[~has])[0]
     oh = np.zeros((M, S, 3))
-    oh[has] = arc.onehot()[ridx]
+    oh[has] = arc.sensing_rows()[ridx]            # the axis's selector, or its row of the sensing matrix
     y = np.zeros((M, S))
     y[has] = arc.y[ridx]
     w = np.zeros((M, S))

@@ -207,6 +207,12 @@ def params_dict(est: Estimate, extra: dict | None = None) -> dict:
     if est.field_error_gcrf_nT is not None:       # optional keys (interface.md: added, never changed)
         out["field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "value")
         out["sigma_field_error_gcrf_nT"] = _series(est.field_error_gcrf_nT, est.epoch0, "sigma")
+    sensing = est.stats.get("sensing") or {}
+    if sensing.get("adopted"):      # optional keys: the sensing axes calibrated (`smoother.adapt_sensing`)
+        from .sensing import PARAMETERS, describe
+        out["sensing_matrix"] = sensing["matrix"]
+        out["sigma_sensing"] = dict(zip(PARAMETERS, sensing["sigma"]))
+        out["sensing_axes"] = describe(sensing["matrix"])
     if extra:
         out.update(extra)
     return to_jsonable(out)

@@ -80,6 +80,11 @@ class SmootherSettings:
                                  "larger field than the prior's), re-solve once with the level raised to it (at "
                                  "most 3x; a windowed run keeps it for every window): accuracy and honest sigma on "
                                  "fast rotators under a disturbed field (docs/design/smoother.md, windows.md)")
+    sensing: str = _f("auto", "the sensing axes beyond one k: auto (after the answer, where a score test of the "
+                      "readings asks for it, fit the eight free entries of a sensing matrix T, T_xx = 1: per-axis "
+                      "gains and tilted, non-orthogonal axes; re-solve with it; a windowed run calibrates on its "
+                      "first window) or off (the interface's one-k model only); docs/design/smoother.md",
+                      choices=("auto", "off"))
     adapt_torque: bool = _f(True, "after the answer (a windowed run's: its first window), re-solve it with the "
                             "process torque's density raised by sqrt(10), 10 and 10^1.5 in turn, each kept while "
                             "the readings' Laplace evidence rises by at least 10 (a windowed run keeps the density "

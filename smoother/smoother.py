@@ -23,6 +23,7 @@ import numpy as np
 
 from . import attitude as att
 from . import dynamics as dyn
+from . import sensing
 from .arc import Arc
 from .errors import SmootherError
 from .covariance import covariance_root, linearisation, slot_covariances, _theta_map, to_estimate, _z0_map
@@ -963,7 +964,10 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", corre
     if not np.all(np.isfinite(sol.w_opt)):
         raise SmootherError(f"no usable solution: every start ended {status}; "
                             + "; ".join(found.stats.get("events", [])[-2:]))
-    est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s)
+    extra = None
+    if found.stats.get("sensing", {}).get("matrix") is not None and found.stats["sensing"].get("adopted"):
+        extra = sensing.consider_columns(sol, arc, np.asarray(found.stats["sensing"]["cov"]))
+    est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s, extra_root=extra)
     est.success = bool(found.accepted and sol.success)
     est.status = status
     est.stats["sigma_post_fit"] = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
@@ -1159,12 +1163,56 @@ def adapt_torque_level(found: Found, settings: SmootherSettings, sigma: float) -
     return _adopted(found, alt, record.get("chi2_robust"), stats)
 
 
+def adapt_sensing(found: Found, arc: Arc, settings: SmootherSettings, sigma: float) -> Found:
+    """Calibrate the sensing axes (per-axis gains, non-orthogonality: `sensing`) where the readings ask for it.
+
+    Tried on an accepted answer, and on a refused one whose robust chi2/n is within `SENSING_REFUSED_MAX`
+    times ``chi2_accept`` (a misalignment of 1 deg was refused at 2.49 against 2.0); a calibrated fit is
+    kept when it is within ``chi2_accept``, and a refused answer so calibrated is accepted.  `sensing` has
+    the reasoning, docs/design/smoother.md the measurements.
+    """
+    sol = found.solution
+    tried = found.accepted or found.chi2_robust <= SENSING_REFUSED_MAX * settings.chi2_accept
+    if settings.sensing == "off" or not tried or not np.all(np.isfinite(sol.w_opt)):
+        return found
+    alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    events = list(found.stats.get("events", []))
+    stats = dict(found.stats, sensing=record)
+    if alt is None:
+        if "delta" in record or "why" in record:
+            events.append(f"sensing axes not calibrated (score {record['score']:.4g}): {record.get('why', '')}")
+        return dataclasses.replace(found, stats=dict(stats, events=events))
+    events.append(sensing_event(record, found.accepted))
+    stats = dict(stats, events=events, solve_s=stats.get("solve_s", 0.0) + record["solve_s"])
+    found = dataclasses.replace(found, accepted=True)
+    return _adopted(found, alt, record["chi2_robust"], stats)
+
+
+def sensing_event(record: dict, accepted_before: bool) -> str:
+    """The event line of a calibration of the sensing axes (`adapt_sensing`, `windows.adapt_window_sensing`)."""
+    d = sensing.describe(record["matrix"])
+    return (f"sensing axes calibrated (the readings' score {record['score']:.4g} > {record['score_min']:g} for one "
+            f"k along the body axes): gains " + "/".join(f"{g:.5g}" for g in d["gains"]) + " of k, tilts "
+            + "/".join(f"{a:.3g}" for a in d["tilt_deg"]) + " deg, non-orthogonality "
+            + ", ".join(f"{k} {v:+.3g}" for k, v in d["non_orthogonality_deg"].items())
+            + f" deg; re-solved {len(record['steps'])}x: robust chi2/n {record['chi2_robust']:.4g}"
+            + ("" if accepted_before else " (the answer refused before it, now accepted)"))
+
+
+#: A refused answer is still calibrated (`adapt_sensing`) when its robust chi2/n is within this factor of
+#: ``chi2_accept``: a sensing error the one-k model cannot follow raises it (1 deg of misalignment: 2.49).
+SENSING_REFUSED_MAX = 2.0
+
+
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
     """Reconstruct one arc with no initial guess (`find_solution`, `adapt_field_error`, `adapt_torque_level`);
     ``success`` False when none was accepted."""
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
+    found = adapt_sensing(found, arc, settings, sigma)
+    if found.stats.get("sensing", {}).get("adopted"):       # the readings' model from here on is T's
+        arc = dataclasses.replace(arc, sensing=np.asarray(found.stats["sensing"]["matrix"], dtype=float))
     found = adapt_field_error(found, settings, sigma)
     found = adapt_torque_level(found, settings, sigma)
     est = finish(found, arc, sigma, correlation_s=settings.residual_correlation_s)

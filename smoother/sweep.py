@@ -103,6 +103,9 @@ _TAIL_COLUMNS = (
     # the DE searches made with other random streams at the same bounds (`seed.search`: the second one made on
     # every arc, `SEARCH_STREAMS_ALWAYS`, counts)
     "seed_restarts",
+    # the sensing axes' score test at the answer (chi-square of 8 dof for one k along the body axes) and
+    # whether the answer was calibrated for them (`smoother.adapt_sensing`)
+    "sensing_score", "sensing_calibrated",
 )
 #: Outcome of a run: a trusted estimate, an estimate its method did not trust, an exception in the
 #: run (deterministic: a rerun gives it again), a run whose worker was lost (rerun on resume).
@@ -795,7 +798,9 @@ def _solver_columns(stats: dict) -> dict:
             "model": None if windows else _answer_model(stats),
             "seed_widenings": stats.get("seed", {}).get("widenings"),
             "torque_density_Nm": _torque_density(stats),
-            "seed_restarts": stats.get("seed", {}).get("restarts")}
+            "seed_restarts": stats.get("seed", {}).get("restarts"),
+            "sensing_score": stats.get("sensing", {}).get("score"),
+            "sensing_calibrated": bool(stats.get("sensing", {}).get("adopted")) if stats.get("sensing") else None}
 
 
 def _torque_density(stats: dict) -> float | None:

@@ -55,6 +55,7 @@ from . import attitude as att
 from . import covariance
 from . import dynamics as dyn
 from . import nlp
+from . import sensing
 from . import smoother as sm
 from .arc import Arc
 from .errors import SmootherError
@@ -598,6 +599,29 @@ def _first_window_adapted(w: Window, r: WindowResult, arc: Arc, sigma: float, ke
     return _result(w, alt, arc.slice(w.start_s, w.stop_s), sigma, True, rec)
 
 
+def adapt_window_sensing(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
+                         sigma: float) -> tuple:
+    """The sensing matrix of the whole run from its first window, as a single arc calibrates it
+    (`smoother.adapt_sensing`): where the first window's readings ask for it, that window is re-solved with it
+    (and accepted, if it was refused for want of it), and every later window's readings are read with it
+    (`Arc.sensing_rows`; its own uncertainty is in the first window's covariance only).  Returns the window's
+    (solution, result) and the run's arc, carrying the matrix where one was calibrated.
+    """
+    if settings.sensing == "off" or not (r.accepted or r.record["chi2_robust"] <= sm.SENSING_REFUSED_MAX
+                                         * settings.chi2_accept) or not np.all(np.isfinite(sol.w_opt)):
+        return sol, r, arc
+    t0 = time.perf_counter()
+    sub = arc.slice(w.start_s, w.stop_s)
+    alt, record = sensing.calibrate(sol, sub, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    event = sm.sensing_event(record, r.accepted) if alt is not None else None
+    if alt is not None:
+        arc = dataclasses.replace(arc, sensing=np.asarray(record["matrix"], dtype=float))
+    r = _first_window_adapted(w, r, arc, sigma, "sensing", "sensing", alt, record, event,
+                              sum(s["iterations"] for s in record.get("steps", [])) if alt is not None else 0)
+    r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
+    return (alt if alt is not None else sol), r, arc
+
+
 def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
                               sigma: float) -> tuple:
     """The process torque's density of the whole run from its first window, as a single arc raises it
@@ -706,6 +730,9 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
         raised = (done[0].record.get(record_key) or {}) if done else {}
         if raised.get("kept"):
             settings = dataclasses.replace(settings, **{setting: raised[value]})
+    calibrated = (done[0].record.get("sensing") or {}) if done else {}
+    if calibrated.get("kept"):          # the sensing matrix calibrated on the first window (`adapt_window_sensing`)
+        arc = dataclasses.replace(arc, sensing=np.asarray(calibrated["matrix"], dtype=float))
     last: WindowResult | None = None
     prev_sol: nlp.Solution | None = None
 
@@ -767,6 +794,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                               found=first_found if w is windows[0] else None,
                               ahead=windows[n + 1] if follows else None)
         if w is windows[0]:
+            sol, r, arc = adapt_window_sensing(w, sol, r, arc, settings, sigma)
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
             sol, r, settings = adapt_window_torque_level(w, sol, r, arc, settings, sigma)
             if auto:
@@ -790,6 +818,8 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
     est.stats["panels_choice"] = panels_choice
     if records and "torque_level" in records[0]:
         est.stats["torque_level"] = records[0]["torque_level"]
+    if records and "sensing" in records[0]:
+        est.stats["sensing"] = records[0]["sensing"]
     if records and "field_error_level" in records[0]:
         est.stats["field_error_level"] = records[0]["field_error_level"]
         warning = sm.field_level_warning(records[0]["field_error_level"])

@@ -401,8 +401,13 @@ def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
              "attempts": [{"stages": [{"length_s": 240.0}, tried]}, {"stages": [{"length_s": 240.0}, rescued]}]}
     assert sweep._solver_columns(batch) == {"seed_s": 2.5, "solve_s": 7.0, "attempts": 2, "rescued_stages": 1,
                                             "reseeds": None, "model": "panels", "seed_widenings": 1,
-                                            "torque_density_Nm": None, "seed_restarts": None}
+                                            "torque_density_Nm": None, "seed_restarts": None,
+                                            "sensing_score": None, "sensing_calibrated": None}
     assert sweep._solver_columns(dict(batch, model_choice={"chosen": "rigid"}))["model"] == "rigid"
+    calibrated = sweep._solver_columns(dict(batch, sensing={"score": 1063.0, "adopted": True}))
+    assert (calibrated["sensing_score"], calibrated["sensing_calibrated"]) == (1063.0, True)
+    quiet = sweep._solver_columns(dict(batch, sensing={"score": 4.2, "score_min": 100.0}))
+    assert (quiet["sensing_score"], quiet["sensing_calibrated"]) == (4.2, False)
     weighed = {"density_Nm": 2e-7, "tried": [{}]}
     assert sweep._solver_columns(dict(batch, torque_level=weighed))["torque_density_Nm"] == 2e-7
     raised = dict(weighed, raised_to_Nm=6.3e-7)
@@ -413,8 +418,8 @@ def test_the_solver_columns_say_how_a_smoother_run_got_its_answer():
     assert sweep._solver_columns(windows) == {"seed_s": 3.0, "solve_s": None, "attempts": None,
                                               "rescued_stages": 0, "reseeds": 2, "model": None,
                                               "seed_widenings": 0, "torque_density_Nm": None,
-                                              "seed_restarts": 1}
+                                              "seed_restarts": 1, "sensing_score": None, "sensing_calibrated": None}
     assert sweep._solver_columns({"iterations": 0}) == {}           # a filter: nothing to say
-    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-11:] == \
+    assert sweep.table_columns(sweep.load_sweep(ROOT / "cases" / "sweeps" / "global-convergence.toml"))[-13:] == \
         ["seed_s", "solve_s", "attempts", "rescued_stages", "reseeds", "model", "chi2_robust", "weak_fraction",
-         "seed_widenings", "torque_density_Nm", "seed_restarts"]
+         "seed_widenings", "torque_density_Nm", "seed_restarts", "sensing_score", "sensing_calibrated"]

@@ -544,3 +544,48 @@ def test_the_window_being_solved_shows_its_seed_and_stages_on_the_bar():
     show({"other": 1})
     assert shown == ["window 1/3: seed: DE generation 10", "window 1/3: seed: polished on 120 s",
                      "window 2/3: 480 s solved, chi2/n 1.02"]
+
+
+def test_a_windowed_run_calibrates_the_sensing_axes_on_its_first_window_and_reads_every_later_one_with_them(
+        tmp_path, monkeypatch):
+    """`windows.adapt_window_sensing`: on a 20-min arc of axes with gains of their own (the simulator's
+    [sensing], 1 % an axis), the first window's score calls for the sensing matrix, that window is re-solved
+    with it, every later window's readings are read with it (its arc carries it), the run fits the readings as
+    white noise and its attitude beats the one-k run's; a resumed run restores the matrix from the first
+    window's checkpoint and gives the same answer."""
+    (tmp_path / "spec.toml").write_text(SPEC.format(duration=1201.0)
+                                        + "\n[sensing]\ngain_error = 0.01\n")
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    settings = SmootherSettings(dipole="constant", bias="constant", sigma_torque_Nm=0.0)
+    seed = SeedSettings(population=120, generations=40)
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    seen = []
+    solve = wn.solve_window
+
+    def spy(arc_, w, *args, **kwargs):
+        seen.append(None if arc_.sensing is None else np.array(arc_.sensing))
+        return solve(arc_, w, *args, **kwargs)
+
+    monkeypatch.setattr(wn, "solve_window", spy)
+    est = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck")
+    record = est.stats["sensing"]
+    assert est.success and est.stats["n_windows_accepted"] == 3 and record["kept"] and record["adopted"]
+    assert seen[0] is None and all(np.array_equal(T, record["matrix"]) for T in seen[1:]) and len(seen) == 3
+    assert any(e["kind"] == "sensing" for e in est.stats["windows"][0]["events"])
+    assert all(w["chi2_robust"] < 1.2 for w in est.stats["windows"])
+
+    def rms_deg(e):
+        idx = np.searchsorted(truth.t_s, e.t_s - 1e-6)
+        return np.degrees(np.sqrt(np.mean(att.error_angle_rad(e.q, truth.q[idx]) ** 2)))
+
+    seen.clear()
+    one_k = wn.smooth_windows(arc, inertia, dataclasses.replace(settings, sensing="off"), seed, ws)
+    assert rms_deg(est) < 0.7 * rms_deg(one_k) and all(T is None for T in seen)
+    sorted((tmp_path / "ck").glob("window-*.npz"))[-1].unlink()
+    seen.clear()
+    again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
+    assert again.stats["resumed_windows"] == 2 and len(seen) == 1 and np.array_equal(seen[0], record["matrix"])
+    np.testing.assert_array_equal(again.q, est.q)
