@@ -12,9 +12,10 @@ T is not an unknown of the NLP: it is fitted to the answer by Gauss-Newton steps
 the NLP profiled out (`score`: the residuals' Jacobian D with respect to δ, projected off the NLP's own
 directions in the constraints' null space), each followed by a re-solve of the NLP from the answer with the
 readings' axis selectors replaced by T's rows (`with_sensing`, `Arc.sensing_rows`: the model then is T's
-exactly, with the offsets the solution holds those of T⁻¹).  At δ = 0 the step's chi-square, the score, is chi-square with
-eight degrees of freedom when the one-k model holds; `smoother.adapt_sensing` calibrates only where it is
-far beyond that (`SCORE_MIN`).  The attitude's covariance gains δ's share (`consider_columns`), so the sigma
+exactly, with the offsets the solution holds those of T⁻¹).  At δ = 0 the step's chi-square, the score, is
+chi-square with eight degrees of freedom when the one-k model holds; `smoother.adapt_sensing` calibrates only
+where it is far beyond that (`SCORE_MIN`) and keeps the calibration only where it removes most of the fit's
+excess chi-square (`EXCESS_REMOVED`).  The attitude's covariance gains δ's share (`consider_columns`), so the sigma
 holds the calibration's own uncertainty.  docs/design/smoother.md has the measurements.
 """
 
@@ -65,6 +66,12 @@ SCORE_MIN = 100.0
 MAX_STEPS = 4
 #: A step of δ below this many of its own sigmas in every entry ends the iteration.
 STEP_SIGMAS = 0.1
+#: A calibration is kept only when it removes at least this share of the one-k fit's robust chi2/n excess over
+#: 1.  Where the misfit is the sensing axes' it removes nearly all of it (a 1 % gain error: 1.14 -> 1.014; 1 deg
+#: of tilt: 2.49 -> 1.012); a wrong answer's residuals can follow the body field too and score high, but the
+#: calibration then explains little of them (holdout-combined draw 12, a 3U 5 deg off: score 86-90, robust
+#: chi2/n 1.29 -> 1.284, and 5.0 -> 7.7 deg off had it been kept).
+EXCESS_REMOVED = 0.25
 #: |δ| beyond this is no sensing error a magnetometer has (20 % of gain, ~11 deg of tilt): not adopted.
 DELTA_MAX = 0.2
 
@@ -207,6 +214,13 @@ def calibrate(sol: Solution, arc, sigma: float, chi2_accept: float,
                   solve_s=float(sum(s["solve_s"] for s in steps)))
     if record["chi2_robust"] > chi2_accept:
         record["why"] = f"the calibrated fit's robust chi2/n {record['chi2_robust']:.3g} > {chi2_accept:g}"
+        return None, record
+    before = sol.chi2_robust(sigma)
+    record["chi2_robust_before"] = before
+    if before - record["chi2_robust"] < max(EXCESS_REMOVED * (before - 1.0), 0.0) or record["chi2_robust"] >= before:
+        record["why"] = (f"the calibrated fit's robust chi2/n {record['chi2_robust']:.4g} removes less than "
+                         f"{EXCESS_REMOVED:g} of the one-k fit's excess over 1 ({before:.4g}): its misfit is "
+                         f"not the sensing axes'")
         return None, record
     record["adopted"] = True
     return cur, record
