@@ -14,17 +14,15 @@ import pytest
 
 from smoother import attitude as att
 from smoother import covariance
-from smoother import dynamics as dyn
-from smoother import nlp
 from smoother import sensing
 from smoother import smoother as sm
 from smoother.case import load_case
 from smoother.pipeline import build_arc
-from smoother.settings import SmootherSettings
 from smoother.simulator import simulate_spec
 from smoother.telemetry import read_truth
 
-from test_nlp import SPEC, _layout, _truth_initial, short_case  # noqa: F401  (a fixture)
+from test_nlp import SPEC, short_case  # noqa: F401  (a fixture)
+from test_smoother import _truth_started_solution
 
 #: The simulator's defect: 2 % of gain and 1 deg of tilt (1-sigma) on the short case's spacecraft and orbit.
 SENSING = "\n[sensing]\ngain_error = 0.02\nmisalignment_deg = 1.0\n"
@@ -37,17 +35,6 @@ def tilted_case(tmp_path_factory):
     simulate_spec(d / "spec.toml", d / "case")
     case = load_case(d / "case" / "case.toml")
     return case, build_arc(case), read_truth(d / "case" / "truth.csv")
-
-
-def _truth_solve(case, arc, truth, span_s=480.0):
-    sub = arc.slice(0.0, span_s)
-    settings = SmootherSettings(dipole="constant")
-    layout = _layout(sub, truth, settings)
-    model = nlp.make_model(settings, sub.t_s[0], sub.t_s[-1], "constant")
-    sol = nlp.solve(sub, dyn.Inertia(case.inertia_kg_m2), settings, model, _truth_initial(sub, truth, layout, model),
-                    1.0, layout=layout)
-    assert sol.success
-    return sol, sub, settings
 
 
 def _errors_deg(sol, sub, truth) -> np.ndarray:
@@ -79,7 +66,7 @@ def test_the_design_matrix_is_the_derivative_of_the_nlps_residuals(short_case):
     rows of T moved by ±ε in each entry of δ (`sensing.with_sensing`, the unknowns held): the kernel's slope,
     the weights and the offsets' share included."""
     case, arc, truth = short_case
-    sol, sub, _ = _truth_solve(case, arc, truth, 300.0)
+    sub, _, sol = _truth_started_solution((case, arc, truth), 300.0)
     D, _ = sensing._design(sol, sub, robust=True)
     eps = 1e-6
     for c in range(len(sensing.PARAMETERS)):
@@ -98,7 +85,7 @@ def test_the_score_is_quiet_on_a_model_consistent_arc(short_case):
     """Without a sensing error the score is chi-square with 8 dof: far below `SCORE_MIN`, below its 99.99 %
     point (31.8), and `adapt_sensing` leaves the answer as it was."""
     case, arc, truth = short_case
-    sol, sub, settings = _truth_solve(case, arc, truth)
+    sub, settings, sol = _truth_started_solution((case, arc, truth), 480.0)
     info = sensing.score(sol, sub)
     assert info["score"] < 31.8
     found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
@@ -113,7 +100,7 @@ def test_a_tilted_sensor_is_calibrated_and_its_attitude_follows(tilted_case):
     an event says so; ``sensing = "off"`` does nothing.  (So short an arc tells T only to 1-3 %: the
     attitude is still ~1.7 deg off, where the one-k fit was 3.7 deg off and its sigma said 0.1.)"""
     case, arc, truth = tilted_case
-    sol, sub, settings = _truth_solve(case, arc, truth)
+    sub, settings, sol = _truth_started_solution((case, arc, truth), 480.0)
     before = _errors_deg(sol, sub, truth)
     found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True, stats={"events": []})
     off = sm.adapt_sensing(found, sub, dataclasses.replace(settings, sensing="off"), 1.0)
