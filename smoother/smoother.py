@@ -965,7 +965,7 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", corre
         raise SmootherError(f"no usable solution: every start ended {status}; "
                             + "; ".join(found.stats.get("events", [])[-2:]))
     extra = None
-    if found.stats.get("sensing", {}).get("matrix") is not None and found.stats["sensing"].get("adopted"):
+    if found.stats.get("sensing", {}).get("adopted"):     # the sensing matrix's own uncertainty (`sensing`)
         extra = sensing.consider_columns(sol, arc, np.asarray(found.stats["sensing"]["cov"]))
     est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s, extra_root=extra)
     est.success = bool(found.accepted and sol.success)
@@ -1205,8 +1205,8 @@ SENSING_REFUSED_MAX = 2.0
 
 
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
-    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_field_error`, `adapt_torque_level`);
-    ``success`` False when none was accepted."""
+    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_sensing`, `adapt_field_error`,
+    `adapt_torque_level`); ``success`` False when none was accepted."""
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
