@@ -265,6 +265,9 @@ class Found:
     chi2_robust: float
     accepted: bool
     stats: dict
+    #: a refused answer's calibration of the sensing axes, made in `find_solution` to stop its re-seeds
+    #: (`sensing.calibrate`'s solution and record), for `adapt_sensing` to adopt; not written anywhere
+    calibrated: tuple | None = field(default=None, repr=False)
 
 
 class Answer(NamedTuple):
@@ -342,6 +345,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     searches = [sd]              # every DE search of the arc, for the stats
     chooser = PanelsChoice(arc, inertia, sd, events)
     failed = FailedFits()
+    calibrated: list = []        # a refusal the sensing axes account for (`_sensing_refusal`)
     best = None
     tried = 0
     second = None                # the attempt whose accepted fit asked for a second opinion
@@ -434,6 +438,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             break
         why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
             settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
+        if best_attempt == len(attempts) - 1 and _sensing_refusal(sol, chi2r, arc, settings, sigma, calibrated):
+            events.append(f"solve from seed candidate {attempt} not accepted: {why}; the sensing axes account for "
+                          f"it (score {calibrated[1]['score']:.4g}): no re-seed, the answer calibrated")
+            break
         events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
         failed.fail(f"seed candidate {attempt}")
     sol, chi2r, rank, best_stages = best
@@ -525,7 +533,22 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
-    return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats)
+    keep = tuple(calibrated) if calibrated and calibrated[0] is not None and not accepted \
+        and best_attempt == len(attempts) - 1 else None
+    return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats, calibrated=keep)
+
+
+def _sensing_refusal(sol: Solution, chi2r: float, arc: Arc, settings: SmootherSettings, sigma: float,
+                     out: list) -> bool:
+    """Whether a refused whole-arc fit is refused for the sensing axes (`sensing.calibrate` keeps a
+    calibration of it): then re-seeding is no use, every start meets the same axes (1 deg of tilt on a 1-h
+    arc: eight starts and 444-896 s, all refused, before the calibration made the first one 0.24 deg).  The
+    calibration is left in ``out`` (solution, record) for `adapt_sensing`."""
+    if settings.sensing == "off" or not sol.success or chi2r > SENSING_REFUSED_MAX * settings.chi2_accept:
+        return False
+    alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    out[:] = [alt, record]
+    return alt is not None
 
 
 def rigid_kept_warning(choice: dict | None) -> str | None:
@@ -1175,7 +1198,10 @@ def adapt_sensing(found: Found, arc: Arc, settings: SmootherSettings, sigma: flo
     tried = found.accepted or found.chi2_robust <= SENSING_REFUSED_MAX * settings.chi2_accept
     if settings.sensing == "off" or not tried or not np.all(np.isfinite(sol.w_opt)):
         return found
-    alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    if found.calibrated is not None and found.calibrated[0] is not None:
+        alt, record = found.calibrated                  # made in `find_solution`, where it ended the re-seeds
+    else:
+        alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
     events = list(found.stats.get("events", []))
     stats = dict(found.stats, sensing=record)
     if alt is None:

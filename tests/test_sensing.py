@@ -14,10 +14,12 @@ import pytest
 
 from smoother import attitude as att
 from smoother import covariance
+from smoother import dynamics as dyn
 from smoother import sensing
 from smoother import smoother as sm
 from smoother.case import load_case
 from smoother.pipeline import build_arc
+from smoother.settings import SeedSettings, SmootherSettings
 from smoother.simulator import simulate_spec
 from smoother.telemetry import read_truth
 
@@ -124,3 +126,17 @@ def test_a_tilted_sensor_is_calibrated_and_its_attitude_follows(tilted_case):
     sig_plain = np.degrees(np.sqrt(np.trace(plain.cov_att_rad2, axis1=1, axis2=2)))
     assert np.median(sig) > 2.0 * np.median(sig_plain)      # T's uncertainty dominates on so short an arc
     assert np.mean((after / sig) ** 2) < 2.0          # the same readings in the same order; 1 is right
+
+
+def test_a_refusal_the_sensing_axes_account_for_ends_the_reseeds_and_is_calibrated(tilted_case):
+    """`smoother.smooth` on the tilted arc from no guess, with ``chi2_accept`` tightened below its one-k fit
+    (1.1) so that the fit is refused as 1 deg of tilt refuses a 1-h arc: the calibration accounts for the
+    refusal, no further start is made (`_sensing_refusal`), and the calibrated answer is accepted."""
+    case, arc, truth = tilted_case
+    settings = SmootherSettings(chi2_accept=1.05)
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), settings, SeedSettings(population=120, generations=40))
+    events = est.stats["events"]
+    assert est.success and len(est.stats["attempts"]) == 1
+    assert any("the sensing axes account for it" in e and "no re-seed" in e for e in events)
+    assert any("sensing axes calibrated" in e and "now accepted" in e for e in events)
+    assert est.stats["sensing"]["adopted"] and est.stats["sensing"]["chi2_robust"] <= settings.chi2_accept
