@@ -210,7 +210,8 @@ def _plain_log_ticks(axis, lo: float, hi: float) -> None:
 
     Over less than a decade matplotlib labels every minor tick in powers of ten, overprinted ("3x10^-2 4x10^-2
     6x10^-2"); here the ticks are at 1, 2, 3, 5 x 10^n over up to a decade, 1, 2, 5 x 10^n up to 2.5 decades, and
-    at the powers of ten beyond, labelled like 0.05 or 20.
+    at the powers of ten beyond, labelled like 0.05 or 20; a span where those give fewer than three ticks gets
+    the finer 1, 1.2, 1.5, 2, 2.5, 3, 4, ..., 9 x 10^n.
     """
     from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
@@ -218,8 +219,14 @@ def _plain_log_ticks(axis, lo: float, hi: float) -> None:
         return
     decades = math.log10(hi / lo)
     subs = (1.0, 2.0, 3.0, 5.0) if decades <= 1.0 else (1.0, 2.0, 5.0) if decades <= 2.5 else (1.0,)
-    ticks = [m * 10.0 ** e for e in range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
-             for m in subs if lo <= m * 10.0 ** e <= hi]
+
+    def within(subs):
+        return [m * 10.0 ** e for e in range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
+                for m in subs if lo <= m * 10.0 ** e <= hi]
+
+    ticks = within(subs)
+    if len(ticks) < 3:          # a span of less than ~2x (0.52-1.05 deg: "1" alone): every 0.1 of a decade's unit
+        ticks = within((1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0))
     axis.set_major_locator(FixedLocator(ticks))
     axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
     axis.set_minor_formatter(NullFormatter())

@@ -374,14 +374,16 @@ def test_long_category_labels_are_shortened_for_the_figures():
 
 def test_a_log_axis_of_less_than_a_decade_is_labelled_with_plain_numbers_only():
     """matplotlib labels every minor tick of a log axis spanning less than a decade (3x10^-2, 4x10^-2, ...,
-    overprinted): the sweep figures' log axes carry plain labels at 1, 2, 3, 5 x 10^n and no minor labels."""
+    overprinted): the sweep figures' log axes carry plain labels at 1, 2, 3, 5 x 10^n and no minor labels, and a
+    span of less than 2x (the sensing sweep's 0.52-1.05 deg, where those left "1" alone) finer ones."""
     from matplotlib.figure import Figure
 
     from smoother.sweep_report import _plain_log_ticks
 
     for lo, hi, expected in ((0.12, 0.9, ["0.2", "0.3", "0.5"]), (0.03, 0.9, ["0.05", "0.1", "0.2", "0.5"]),
                              (0.04, 9.0, ["0.05", "0.1", "0.2", "0.5", "1", "2", "5"]),
-                             (0.01, 200.0, ["0.01", "0.1", "1", "10", "100"])):
+                             (0.01, 200.0, ["0.01", "0.1", "1", "10", "100"]),
+                             (0.52, 1.05, ["0.6", "0.7", "0.8", "0.9", "1"])):
         fig = Figure()
         ax = fig.subplots()
         ax.set(xscale="log", xlim=(lo, hi))
