@@ -58,6 +58,7 @@ def _prior_information() -> np.ndarray:
     S, R = np.array(sym), np.array(rot)
     return S.T @ S / PRIOR_SIGMA ** 2 + R.T @ R / ROTATION_PRIOR_RAD ** 2
 
+
 #: The score (chi-square of 8 dof under the one-k model) above which the answer is calibrated.  Its 99.99 %
 #: point is 31.8; model errors the score sees too (unmodelled field and torques leave residuals that follow the
 #: field a little) are measured in docs/design/smoother.md.
@@ -92,9 +93,9 @@ def _kernel_slope(r: np.ndarray, delta: float | None) -> np.ndarray:
     return np.sqrt((1.0 + a) / 2.0) / a
 
 
-def _design(sol: Solution, arc, robust: bool) -> tuple[np.ndarray, np.ndarray]:
+def _design(sol: Solution, arc, robust: bool) -> np.ndarray:
     """D (n_rows, n_δ), the Jacobian of the NLP's residual vector E with respect to δ at ``sol`` (``robust``: the
-    readings' rows through the pseudo-Huber root), and the flat slot index of every reading row.
+    readings' rows through the pseudo-Huber root).
 
     A reading of axis a is ``k T[a] · A B + T[a] · c`` (`Arc.sensing_rows`, c the solution's offsets at its
     time), so ∂ŷ/∂T[a, j] = k (A B)_j + c_j; the offsets' part lies in the span of the offsets' own unknowns
@@ -125,7 +126,7 @@ def _design(sol: Solution, arc, robust: bool) -> tuple[np.ndarray, np.ndarray]:
     for col, (i, j) in enumerate(_ENTRIES):
         on = axis == i
         D[flat[on], col] = scale[on] * (sol.k * b_body[on, j] + offsets[on, j])
-    return D, flat
+    return D
 
 
 def score(sol: Solution, arc, robust: bool = True, delta: np.ndarray | None = None) -> dict:
@@ -135,10 +136,10 @@ def score(sol: Solution, arc, robust: bool = True, delta: np.ndarray | None = No
     mapped back (`covariance_root`), the projection Q = I - J root rootᵀ Jᵀ takes D off the NLP's directions:
     the step is -(DᵀQD)⁻¹ DᵀE (DᵀQE = DᵀE at the optimum), its covariance (DᵀQD)⁻¹, and the score
     ``EᵀD (DᵀQD)⁻¹ DᵀE`` the chi-square the step would remove, with δ's prior (`_prior_information`, about
-    zero; the readings of ``sol`` are those corrected by ``delta``, default zero) added to DᵀQD and DᵀE.
+    zero, at ``delta``: ``sol`` solved with T = I + ``delta``, default zero) added to DᵀQD and DᵀE.
     """
     lin = linearisation(sol)
-    D, _ = _design(sol, arc, robust)
+    D = _design(sol, arc, robust)
     A = covariance_root(sol).T @ (lin["J"].T @ D)                # (r, n_δ)
     delta = np.zeros(len(PARAMETERS)) if delta is None else np.asarray(delta, dtype=float)
     prior = _prior_information()
@@ -169,7 +170,7 @@ def consider_columns(sol: Solution, arc, cov: np.ndarray, robust: bool = True) -
     """Columns (n_w, n_δ) to append to ``sol``'s covariance root so that it holds the uncertainty ``cov`` of δ
     too: the unknowns move by dw/dδ = -root rootᵀ Jᵀ D per unit of δ, scaled by a root of ``cov``."""
     lin = linearisation(sol)
-    D, _ = _design(sol, arc, robust)
+    D = _design(sol, arc, robust)
     root = covariance_root(sol)
     A = root.T @ (lin["J"].T @ D)
     lam, V = np.linalg.eigh(np.asarray(cov, dtype=float))

@@ -265,8 +265,8 @@ class Found:
     chi2_robust: float
     accepted: bool
     stats: dict
-    #: a refused answer's calibration of the sensing axes, made in `find_solution` to stop its re-seeds
-    #: (`sensing.calibrate`'s solution and record), for `adapt_sensing` to adopt; not written anywhere
+    #: the refused answer's calibration of the sensing axes where `find_solution` already tried it
+    #: (`sensing_calibration`: the solution or None, and the record), for `adapt_sensing`; not written anywhere
     calibrated: tuple | None = field(default=None, repr=False)
 
 
@@ -345,7 +345,7 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     searches = [sd]              # every DE search of the arc, for the stats
     chooser = PanelsChoice(arc, inertia, sd, events)
     failed = FailedFits()
-    calibrated: list = []        # a refusal the sensing axes account for (`_sensing_refusal`)
+    calibrations = {}            # attempt -> its refused fit's `sensing_calibration`, where tried
     best = None
     tried = 0
     second = None                # the attempt whose accepted fit asked for a second opinion
@@ -438,10 +438,16 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             break
         why = f"robust chi2/n = {chi2r:.3g} > {settings.chi2_accept:g} ({sol.status})" if chi2r > \
             settings.chi2_accept else f"the solver stopped with {sol.status} (robust chi2/n = {chi2r:.3g})"
-        if best_attempt == len(attempts) - 1 and _sensing_refusal(sol, chi2r, arc, settings, sigma, calibrated):
-            events.append(f"solve from seed candidate {attempt} not accepted: {why}; the sensing axes account for "
-                          f"it (score {calibrated[1]['score']:.4g}): no re-seed, the answer calibrated")
-            break
+        if best_attempt == len(attempts) - 1 and sol.success:
+            # every start meets the same sensing axes: where they account for the refusal, re-seeding is no use
+            # (1 deg of tilt on a 1-h arc: eight starts and 444-896 s, all refused, before the calibration made
+            # the first one 0.24 deg)
+            calibrations[best_attempt] = sensing_calibration(sol, chi2r, False, arc, settings, sigma)
+            tried = calibrations[best_attempt]
+            if tried is not None and tried[0] is not None:
+                events.append(f"solve from seed candidate {attempt} not accepted: {why}; the sensing axes account "
+                              f"for it (score {tried[1]['score']:.4g}): no re-seed, the answer calibrated")
+                break
         events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
         failed.fail(f"seed candidate {attempt}")
     sol, chi2r, rank, best_stages = best
@@ -533,22 +539,8 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
     if accepted and chi2r > 2.0:
         events.append(f"accepted with robust chi2/n = {chi2r:.3g}: the readings hold more than white noise "
                       f"(unmodelled field, bias or dipole variation)")
-    keep = tuple(calibrated) if calibrated and calibrated[0] is not None and not accepted \
-        and best_attempt == len(attempts) - 1 else None
-    return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats, calibrated=keep)
-
-
-def _sensing_refusal(sol: Solution, chi2r: float, arc: Arc, settings: SmootherSettings, sigma: float,
-                     out: list) -> bool:
-    """Whether a refused whole-arc fit is refused for the sensing axes (`sensing.calibrate` keeps a
-    calibration of it): then re-seeding is no use, every start meets the same axes (1 deg of tilt on a 1-h
-    arc: eight starts and 444-896 s, all refused, before the calibration made the first one 0.24 deg).  The
-    calibration is left in ``out`` (solution, record) for `adapt_sensing`."""
-    if settings.sensing == "off" or not sol.success or chi2r > SENSING_REFUSED_MAX * settings.chi2_accept:
-        return False
-    alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
-    out[:] = [alt, record]
-    return alt is not None
+    return Found(solution=sol, chi2_robust=chi2r, accepted=bool(accepted), stats=stats,
+                 calibrated=None if accepted else calibrations.get(best_attempt))
 
 
 def rigid_kept_warning(choice: dict | None) -> str | None:
@@ -1194,14 +1186,11 @@ def adapt_sensing(found: Found, arc: Arc, settings: SmootherSettings, sigma: flo
     kept when it is within ``chi2_accept``, and a refused answer so calibrated is accepted.  `sensing` has
     the reasoning, docs/design/smoother.md the measurements.
     """
-    sol = found.solution
-    tried = found.accepted or found.chi2_robust <= SENSING_REFUSED_MAX * settings.chi2_accept
-    if settings.sensing == "off" or not tried or not np.all(np.isfinite(sol.w_opt)):
+    tried = found.calibrated or sensing_calibration(found.solution, found.chi2_robust, found.accepted, arc,
+                                                     settings, sigma)
+    if tried is None:
         return found
-    if found.calibrated is not None and found.calibrated[0] is not None:
-        alt, record = found.calibrated                  # made in `find_solution`, where it ended the re-seeds
-    else:
-        alt, record = sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    alt, record = tried
     events = list(found.stats.get("events", []))
     stats = dict(found.stats, sensing=record)
     if alt is None:
@@ -1223,6 +1212,18 @@ def sensing_event(record: dict, accepted_before: bool) -> str:
             + ", ".join(f"{k} {v:+.3g}" for k, v in d["non_orthogonality_deg"].items())
             + f" deg; re-solved {len(record['steps'])}x: robust chi2/n {record['chi2_robust']:.4g}"
             + ("" if accepted_before else " (the answer refused before it, now accepted)"))
+
+
+def sensing_calibration(sol: Solution, chi2r: float, accepted: bool, arc: Arc, settings: SmootherSettings,
+                        sigma: float) -> tuple | None:
+    """`sensing.calibrate` of an answer (robust chi2/n ``chi2r``) where it is tried: the setting on, the
+    solution finite, and the answer accepted or refused within `SENSING_REFUSED_MAX` times ``chi2_accept``;
+    None where it is not tried.  The one rule of `adapt_sensing`, `find_solution`'s refusals and
+    `windows.adapt_window_sensing`."""
+    if settings.sensing == "off" or not np.all(np.isfinite(sol.w_opt)) or not (
+            accepted or chi2r <= SENSING_REFUSED_MAX * settings.chi2_accept):
+        return None
+    return sensing.calibrate(sol, arc, sigma, settings.chi2_accept, robust=settings.robust == "huber")
 
 
 #: A refused answer is still calibrated (`adapt_sensing`) when its robust chi2/n is within this factor of

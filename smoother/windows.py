@@ -55,7 +55,6 @@ from . import attitude as att
 from . import covariance
 from . import dynamics as dyn
 from . import nlp
-from . import sensing
 from . import smoother as sm
 from .arc import Arc
 from .errors import SmootherError
@@ -607,12 +606,12 @@ def adapt_window_sensing(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc
     (`Arc.sensing_rows`; its own uncertainty is in the first window's covariance only).  Returns the window's
     (solution, result) and the run's arc, carrying the matrix where one was calibrated.
     """
-    if settings.sensing == "off" or not (r.accepted or r.record["chi2_robust"] <= sm.SENSING_REFUSED_MAX
-                                         * settings.chi2_accept) or not np.all(np.isfinite(sol.w_opt)):
-        return sol, r, arc
     t0 = time.perf_counter()
-    sub = arc.slice(w.start_s, w.stop_s)
-    alt, record = sensing.calibrate(sol, sub, sigma, settings.chi2_accept, robust=settings.robust == "huber")
+    tried = sm.sensing_calibration(sol, r.record["chi2_robust"], r.accepted, arc.slice(w.start_s, w.stop_s),
+                                   settings, sigma)
+    if tried is None:
+        return sol, r, arc
+    alt, record = tried
     event = sm.sensing_event(record, r.accepted) if alt is not None else None
     if alt is not None:
         arc = dataclasses.replace(arc, sensing=np.asarray(record["matrix"], dtype=float))

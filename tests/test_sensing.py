@@ -69,7 +69,7 @@ def test_the_design_matrix_is_the_derivative_of_the_nlps_residuals(short_case):
     the weights and the offsets' share included."""
     case, arc, truth = short_case
     sub, _, sol = _truth_started_solution((case, arc, truth), 300.0)
-    D, _ = sensing._design(sol, sub, robust=True)
+    D = sensing._design(sol, sub, robust=True)
     eps = 1e-6
     for c in range(len(sensing.PARAMETERS)):
         e = np.zeros(len(sensing.PARAMETERS))
@@ -131,7 +131,7 @@ def test_a_tilted_sensor_is_calibrated_and_its_attitude_follows(tilted_case):
 def test_a_refusal_the_sensing_axes_account_for_ends_the_reseeds_and_is_calibrated(tilted_case):
     """`smoother.smooth` on the tilted arc from no guess, with ``chi2_accept`` tightened below its one-k fit
     (1.1) so that the fit is refused as 1 deg of tilt refuses a 1-h arc: the calibration accounts for the
-    refusal, no further start is made (`_sensing_refusal`), and the calibrated answer is accepted."""
+    refusal, no further start is made (`find_solution`), and the calibrated answer is accepted."""
     case, arc, truth = tilted_case
     settings = SmootherSettings(chi2_accept=1.05)
     est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), settings, SeedSettings(population=120, generations=40))
