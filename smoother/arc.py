@@ -34,6 +34,8 @@ class Arc:
     - ``sigma_white`` the readings' noise apart from the jitter, estimated with it (`with_jitter`), else None
     - ``sensing`` (3, 3) the sensing matrix T the smoother fits its readings with (`sensing_rows`), where it
       calibrated one (`smoother.adapt_sensing`), else None: the interface's one k along the body axes
+    - ``sensing_cov`` (8, 8) the covariance of T's free entries (`sensing.PARAMETERS`) where T was calibrated:
+      its share of every estimate's uncertainty (`sensing.consider_root`), else None
     """
 
     epoch0: np.datetime64
@@ -50,6 +52,7 @@ class Arc:
     jitter_s: float | None = field(default=None, compare=False)
     sigma_white: float | None = field(default=None, compare=False)
     sensing: np.ndarray | None = field(default=None, repr=False, compare=False)
+    sensing_cov: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def n(self) -> int:

@@ -21,6 +21,8 @@ holds the calibration's own uncertainty.  docs/design/smoother.md has the measur
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from . import attitude as att
@@ -176,6 +178,23 @@ def consider_columns(sol: Solution, arc, cov: np.ndarray, robust: bool = True) -
     lam, V = np.linalg.eigh(np.asarray(cov, dtype=float))
     L = V * np.sqrt(np.maximum(lam, 0.0))
     return -root @ (A @ L)
+
+
+def calibrated_arc(arc, record: dict):
+    """``arc`` read with the sensing matrix of an adopted calibration ``record`` (`calibrate`): T and the
+    covariance of its free entries, so that every later estimate holds T's uncertainty (`consider_root`)."""
+    return dataclasses.replace(arc, sensing=np.asarray(record["matrix"], dtype=float),
+                               sensing_cov=np.asarray(record["cov"], dtype=float))
+
+
+def consider_root(sol: Solution, arc, robust: bool = True) -> np.ndarray | None:
+    """The columns T's uncertainty adds to the covariance root of ``sol`` (`consider_columns`), solved with
+    ``arc``'s sensing matrix held fixed; None where ``arc`` carries none (`calibrated_arc`).  A window after the
+    one T was calibrated on gets the share its own readings take from T; what T's error did to the window before
+    it reaches it through the arrival cost too, which these columns leave out."""
+    if arc.sensing_cov is None:
+        return None
+    return consider_columns(sol, arc, arc.sensing_cov, robust)
 
 
 def calibrate(sol: Solution, arc, sigma: float, chi2_accept: float,

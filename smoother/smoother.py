@@ -979,10 +979,8 @@ def finish(found: Found, arc: Arc, sigma: float, method: str = "smoother", corre
     if not np.all(np.isfinite(sol.w_opt)):
         raise SmootherError(f"no usable solution: every start ended {status}; "
                             + "; ".join(found.stats.get("events", [])[-2:]))
-    extra = None
-    if found.stats.get("sensing", {}).get("adopted"):     # the sensing matrix's own uncertainty (`sensing`)
-        extra = sensing.consider_columns(sol, arc, np.asarray(found.stats["sensing"]["cov"]))
-    est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s, extra_root=extra)
+    est = to_estimate(sol, arc, sigma, method, dict(found.stats), correlation_s,
+                      extra_root=sensing.consider_root(sol, arc))     # the sensing matrix's own uncertainty
     est.success = bool(found.accepted and sol.success)
     est.status = status
     est.stats["sigma_post_fit"] = float(np.sqrt(np.mean(np.minimum(est.residual ** 2, (5 * sigma) ** 2))))
@@ -1239,7 +1237,7 @@ def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_sett
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
     found = adapt_sensing(found, arc, settings, sigma)
     if found.stats.get("sensing", {}).get("adopted"):       # the readings' model from here on is T's
-        arc = dataclasses.replace(arc, sensing=np.asarray(found.stats["sensing"]["matrix"], dtype=float))
+        arc = sensing.calibrated_arc(arc, found.stats["sensing"])
     found = adapt_field_error(found, settings, sigma)
     found = adapt_torque_level(found, settings, sigma)
     est = finish(found, arc, sigma, correlation_s=settings.residual_correlation_s)

@@ -55,6 +55,7 @@ from . import attitude as att
 from . import covariance
 from . import dynamics as dyn
 from . import nlp
+from . import sensing
 from . import smoother as sm
 from .arc import Arc
 from .errors import SmootherError
@@ -253,7 +254,8 @@ def _result(w: Window, sol: nlp.Solution, sub: Arc, sigma: float, accepted: bool
     # the model's covariance: the sandwich for correlated residuals (`covariance.correlated_residuals_root`, single
     # arcs) costs ~N r² per window (0.9 s on a 1-h arc with r = 1114 free unknowns; scaled to a 5400-s window's
     # readings and unknowns, ~3 s each, ~55 s on the 24-h case: an estimate, not measured)
-    est = covariance.to_estimate(sol, sub, sigma, "smoother", {})
+    # the sensing matrix's uncertainty, where the first window calibrated one (`sensing.consider_root`)
+    est = covariance.to_estimate(sol, sub, sigma, "smoother", {}, extra_root=sensing.consider_root(sol, sub))
     return WindowResult(window=w, accepted=accepted, record=record, t_s=est.t_s, q=est.q,
                         omega=est.omega_body_rad_s, cov_att=est.cov_att_rad2, sigma_omega=est.sigma_omega_rad_s,
                         residual=est.residual, k=est.k, sigma_k=est.sigma_k, bias=est.bias_nT,
@@ -603,7 +605,7 @@ def adapt_window_sensing(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc
     """The sensing matrix of the whole run from its first window, as a single arc calibrates it
     (`smoother.adapt_sensing`): where the first window's readings ask for it, that window is re-solved with it
     (and accepted, if it was refused for want of it), and every later window's readings are read with it
-    (`Arc.sensing_rows`; its own uncertainty is in the first window's covariance only).  Returns the window's
+    (`Arc.sensing_rows`), every window's covariance holding its uncertainty (`sensing.consider_root`).  Returns the window's
     (solution, result) and the run's arc, carrying the matrix where one was calibrated.
     """
     t0 = time.perf_counter()
@@ -614,7 +616,7 @@ def adapt_window_sensing(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc
     alt, record = tried
     event = sm.sensing_event(record, r.accepted) if alt is not None else None
     if alt is not None:
-        arc = dataclasses.replace(arc, sensing=np.asarray(record["matrix"], dtype=float))
+        arc = sensing.calibrated_arc(arc, record)
     r = _first_window_adapted(w, r, arc, sigma, "sensing", "sensing", alt, record, event,
                               sum(s["iterations"] for s in record.get("steps", [])) if alt is not None else 0)
     r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
@@ -731,7 +733,7 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
             settings = dataclasses.replace(settings, **{setting: raised[value]})
     calibrated = (done[0].record.get("sensing") or {}) if done else {}
     if calibrated.get("kept"):          # the sensing matrix calibrated on the first window (`adapt_window_sensing`)
-        arc = dataclasses.replace(arc, sensing=np.asarray(calibrated["matrix"], dtype=float))
+        arc = sensing.calibrated_arc(arc, calibrated)
     last: WindowResult | None = None
     prev_sol: nlp.Solution | None = None
 

@@ -24,6 +24,7 @@ from smoother import smoother as sm
 from smoother import windows as wn
 from smoother.case import load_case
 from smoother.errors import SmootherError
+from smoother.evaluate import errors
 from smoother.pipeline import build_arc
 from smoother.settings import SeedSettings, SmootherSettings, WindowSettings
 from smoother.simulator import simulate_spec
@@ -551,8 +552,9 @@ def test_a_windowed_run_calibrates_the_sensing_axes_on_its_first_window_and_read
     """`windows.adapt_window_sensing`: on a 20-min arc of axes with gains of their own (the simulator's
     [sensing], 1 % an axis), the first window's score calls for the sensing matrix, that window is re-solved
     with it, every later window's readings are read with it (its arc carries it), the run fits the readings as
-    white noise and its attitude beats the one-k run's; a resumed run restores the matrix from the first
-    window's checkpoint and gives the same answer."""
+    white noise and its attitude beats the one-k run's, every window's sigma holding the matrix's uncertainty
+    (without it, NEES 200: the later windows' sigma 0.25 deg against errors of 1.4); a resumed run restores the
+    matrix from the first window's checkpoint and gives the same answer."""
     (tmp_path / "spec.toml").write_text(SPEC.format(duration=1201.0)
                                         + "\n[sensing]\ngain_error = 0.01\n")
     simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
@@ -584,6 +586,7 @@ def test_a_windowed_run_calibrates_the_sensing_axes_on_its_first_window_and_read
     seen.clear()
     one_k = wn.smooth_windows(arc, inertia, dataclasses.replace(settings, sensing="off"), seed, ws)
     assert rms_deg(est) < 0.7 * rms_deg(one_k) and all(T is None for T in seen)
+    assert errors(est, truth).nees_mean < 6.0            # 3 for 3 dof: 2.0 measured
     sorted((tmp_path / "ck").glob("window-*.npz"))[-1].unlink()
     seen.clear()
     again = wn.smooth_windows(arc, inertia, settings, seed, ws, checkpoint_dir=tmp_path / "ck", resume=True)
