@@ -1241,20 +1241,23 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     long_enough = (t1_s - t0_s) >= 2 * settings.bias_knot_s
     bk = knot_times(t0_s, t1_s, settings.bias_knot_s) if settings.bias == "linear" and long_enough \
         else np.array([t0_s])
-    normals = ()
     # panels = "auto" is resolved by find_solution / smooth_windows (choose_panels); a model made
     # directly from unresolved settings is the walk model, as `dipole_densities` says
-    if settings.panels == "on":
-        try:
-            nrm = dyn.unit_normals(settings.panel_normals_body)
-        except ValueError as e:
-            from .errors import SettingsError
-
-            raise SettingsError(None, f"[smoother] panel_normals_body: {e}") from None
-        normals = tuple(tuple(float(v) for v in row) for row in nrm)
+    normals = panel_normals(settings) if settings.panels == "on" else ()
     fk = knot_times(t0_s, t1_s, settings.field_error_knot_s) if settings.field_error_nT > 0 else np.zeros(0)
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0,
                  normals=normals, field_knots_s=fk)
+
+
+def panel_normals(settings: SmootherSettings) -> tuple:
+    """The faces' unit outward normals (body axes) of the panels model, from ``panel_normals_body``."""
+    try:
+        nrm = dyn.unit_normals(settings.panel_normals_body)
+    except ValueError as e:
+        from .errors import SettingsError
+
+        raise SettingsError(None, f"[smoother] panel_normals_body: {e}") from None
+    return tuple(tuple(float(v) for v in row) for row in nrm)
 
 
 def _values_at(knots_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ the fit from it to the whole arc in stages, each solved by IPOPT; the
 acceptance test trusts a fit only when IPOPT converged and its robust
 chi-square per reading says the residuals are noise, and re-seeds otherwise
 (`find_solution`).  An accepted answer is then checked against the simpler
-model (`_rigid_check`), the faces against the walk (`_faces_check`), and,
+model (`_rigid_check`), the faces against the walk (`_faces_check`, and again
+once the sensing axes are calibrated, `adapt_faces`), and,
 when it is weakly determined or came after starts that led nowhere, against
 starts turned about the field (`_turned_opinions`); white fits far from the
 answer make its status say ambiguous (`distinct_white_fits`).  `smooth` is
@@ -29,7 +30,7 @@ from .errors import SmootherError
 from .covariance import covariance_root, linearisation, slot_covariances, _theta_map, to_estimate, _z0_map
 from .nlp import (
     choose_model, FE_SCALE_NT, Initial, initial_from, knot_times, make_layout, make_model, nodes_from_track,
-    _p_slice, Prior, propagate_nodes, _run_solver, Solution, solve, stage_dipole, Track, with_step_for,
+    _p_slice, panel_normals, Prior, propagate_nodes, _run_solver, Solution, solve, stage_dipole, Track, with_step_for,
 )
 from .observability import LONG_ARC_S, WEAK_FRACTION, WEAK_SIGMA_DEG, weak_axis
 from .results import Estimate
@@ -1201,6 +1202,70 @@ def adapt_sensing(found: Found, arc: Arc, settings: SmootherSettings, sigma: flo
     return _adopted(found, alt, record["chi2_robust"], stats)
 
 
+def faces_refit(sol: Solution, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings,
+                sigma: float) -> tuple[Solution | None, dict]:
+    """The faces model fitted from the walk's answer ``sol`` on ``arc``; returned where it fits better.
+
+    The process model is chosen before the sensing axes are calibrated (`choose_panels`, `_faces_check`), so
+    under a sensing error both candidates fit readings the one-k model cannot follow and the choice is made on
+    that misfit: a 3-h flare-spec arc with 1 % gains and 0.5 deg tilts chose the walk (the bank's likelihood
+    -11449 against -13886 for the faces, the faces check's scores 7971 against 8601) and ended 0.68 deg RMS
+    once calibrated, where the faces model, calibrated alike, gives 0.233 (0.239 without the sensing error).
+    So once T is adopted the faces model is fitted again, warm from the calibrated walk's answer with the same
+    knots and layout, and kept where `fit_score` prefers it within ``chi2_accept``, the `_faces_check` rule.
+    Returns (the faces' fit or None, the record).
+    """
+    fs = dataclasses.replace(settings, panels="on")
+    model = dataclasses.replace(sol.model, normals=panel_normals(fs))
+    init = initial_from(sol, sol.layout, model, arc, inertia, settings.max_step_s)
+    alt = solve(arc, inertia, fs, model, init, sigma, layout=sol.layout)
+    alt_chi2 = alt.chi2_robust(sigma)
+    record = {"walk_chi2_robust": sol.chi2_robust(sigma), "panels_chi2_robust": alt_chi2,
+              "panels_status": alt.status, "iterations": alt.iterations, "solve_s": alt.solve_s,
+              "walk_score": fit_score(sol, sigma), "chosen": "walk"}
+    if not (alt.success and np.all(np.isfinite(alt.w_opt)) and alt_chi2 <= settings.chi2_accept):
+        record["panels_score"] = float("inf")
+        record["why"] = f"the faces' fit ended {alt.status} at robust chi2/n {alt_chi2:.3g}"
+        return None, record
+    record["panels_score"] = fit_score(alt, sigma)
+    if record["panels_score"] >= record["walk_score"]:
+        return None, record
+    record["chosen"] = "panels"
+    return alt, record
+
+
+def refits_faces(sol: Solution, resolved: SmootherSettings, calibrated: bool, t1_s: float) -> bool:
+    """Whether `faces_refit` is tried where the case's ``panels`` is "auto": the sensing axes calibrated, the
+    choice (``resolved``, the run's settings) the walk, and the answer not the rigid model (whose fit, white,
+    needs neither process model)."""
+    return bool(calibrated and resolved.panels != "on" and not is_rigid(sol, resolved, t1_s))
+
+
+def faces_refit_event(record: dict) -> str:
+    """The event line of `faces_refit`."""
+    if record["chosen"] == "panels":
+        return (f"process model after the sensing calibration: panels (score {record['panels_score']:.1f} "
+                f"against the walk's {record['walk_score']:.1f}: the walk was chosen on readings the one-k "
+                f"model could not follow)")
+    return (f"process model after the sensing calibration: walk kept (score {record['walk_score']:.1f} against "
+            f"the panels' {record['panels_score']:.1f}" + (f"; {record['why']}" if "why" in record else "") + ")")
+
+
+def adapt_faces(found: Found, arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, sigma: float) -> Found:
+    """The process model chosen again once the sensing axes are calibrated (`faces_refit`); ``arc`` carries T."""
+    resolved = dataclasses.replace(settings, panels=found.stats.get("panels", settings.panels))
+    if not (found.accepted and settings.panels == "auto" and refits_faces(
+            found.solution, resolved, bool(found.stats.get("sensing", {}).get("adopted")), float(arc.t_s[-1]))):
+        return found
+    alt, record = faces_refit(found.solution, arc, inertia, resolved, sigma)
+    events = list(found.stats.get("events", [])) + [faces_refit_event(record)]
+    stats = dict(found.stats, faces_after_sensing=record, events=events,
+                 solve_s=found.stats.get("solve_s", 0.0) + record["solve_s"])
+    if alt is not None:
+        stats["panels"] = "on"
+    return _adopted(found, alt, record.get("panels_chi2_robust"), stats)
+
+
 def sensing_event(record: dict, accepted_before: bool) -> str:
     """The event line of a calibration of the sensing axes (`adapt_sensing`, `windows.adapt_window_sensing`)."""
     d = sensing.describe(record["matrix"])
@@ -1230,14 +1295,15 @@ SENSING_REFUSED_MAX = 2.0
 
 
 def smooth(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, seed_settings, progress=None) -> Estimate:
-    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_sensing`, `adapt_field_error`,
-    `adapt_torque_level`); ``success`` False when none was accepted."""
+    """Reconstruct one arc with no initial guess (`find_solution`, `adapt_sensing` and where it calibrates
+    `adapt_faces`, `adapt_field_error`, `adapt_torque_level`); ``success`` False when none was accepted."""
     t_all = time.perf_counter()
     sigma, source = reading_sigma(arc)
     found = find_solution(arc, inertia, settings, seed_settings, sigma, progress=progress)
     found = adapt_sensing(found, arc, settings, sigma)
     if found.stats.get("sensing", {}).get("adopted"):       # the readings' model from here on is T's
         arc = sensing.calibrated_arc(arc, found.stats["sensing"])
+        found = adapt_faces(found, arc, inertia, settings, sigma)
     found = adapt_field_error(found, settings, sigma)
     found = adapt_torque_level(found, settings, sigma)
     est = finish(found, arc, sigma, correlation_s=settings.residual_correlation_s)

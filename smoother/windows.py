@@ -9,7 +9,8 @@ before.  Per segment:
 1. the first window is found with no initial guess (`smoother.find_solution`:
    DE seed, continuation, acceptance), then re-solved on the window grid; with
    ``panels = "auto"`` one process model is chosen for every window on the first
-   window's readings (`_process_model`);
+   window's readings (`_process_model`; again once its sensing axes are calibrated,
+   `adapt_window_faces`);
 2. each next window is warm-started from the last (`nlp.initial_from`;
    its new span from the filter run on from the last window's end,
    `smoother.filter_track`, or in stages when that start fails) and carries the
@@ -623,6 +624,33 @@ def adapt_window_sensing(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc
     return (alt if alt is not None else sol), r, arc
 
 
+def adapt_window_faces(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, inertia: dyn.Inertia,
+                       settings: SmootherSettings, panels_choice: dict, sigma: float) -> tuple:
+    """The process model chosen again on the first window once its sensing axes are calibrated, as on a single
+    arc (`smoother.adapt_faces`): where the faces model, fitted warm from the calibrated walk, fits better, that
+    window's answer is the faces' and every later window uses them.  ``settings`` are the run's, resolved;
+    ``panels_choice`` the choice's record.  Returns the window's (solution, result), the settings and the
+    choice's record, which a resumed run reads (`smooth_windows`).
+    """
+    calibrated = bool((r.record.get("sensing") or {}).get("kept"))
+    if not (r.accepted and sm.refits_faces(sol, settings, calibrated, w.grid_stop_s)):
+        return sol, r, settings, panels_choice
+    t0 = time.perf_counter()
+    sub = arc.slice(w.start_s, w.stop_s)
+    alt, record = sm.faces_refit(sol, sub, inertia, settings, sigma)
+    panels_choice = dict(panels_choice or {}, after_sensing=record)
+    event = sm.faces_refit_event(record)
+    r.record["events"].append({"t_s": w.start_s, "kind": "process model",
+                               "detail": event + ("; kept for every window" if alt is not None else "")})
+    if alt is not None:
+        rec = dict(r.record, status=alt.status, chi2_robust=record["panels_chi2_robust"], chi2=alt.chi2,
+                   iterations=r.record["iterations"] + alt.iterations)
+        r = _result(w, alt, sub, sigma, True, rec)
+        sol, settings = alt, dataclasses.replace(settings, panels="on")
+    r.record["wall_s"] = r.record["wall_s"] + time.perf_counter() - t0
+    return sol, r, settings, panels_choice
+
+
 def adapt_window_torque_level(w: Window, sol: nlp.Solution, r: WindowResult, arc: Arc, settings: SmootherSettings,
                               sigma: float) -> tuple:
     """The process torque's density of the whole run from its first window, as a single arc raises it
@@ -796,6 +824,9 @@ def smooth_windows(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, s
                               ahead=windows[n + 1] if follows else None)
         if w is windows[0]:
             sol, r, arc = adapt_window_sensing(w, sol, r, arc, settings, sigma)
+            if auto:
+                sol, r, settings, panels_choice = adapt_window_faces(w, sol, r, arc, inertia, settings,
+                                                                     panels_choice, sigma)
             sol, r, settings = adapt_window_field_level(w, sol, r, arc, settings, sigma)
             sol, r, settings = adapt_window_torque_level(w, sol, r, arc, settings, sigma)
             if auto:

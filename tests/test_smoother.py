@@ -466,6 +466,46 @@ def test_when_the_filter_bank_picks_the_walk_the_smoothers_fits_decide(tmp_path)
     assert np.degrees(np.sqrt(np.mean(att.error_angle_rad(est.q, truth.q[idx]) ** 2))) < 0.06
 
 
+def test_once_the_sensing_axes_are_calibrated_the_faces_model_is_fitted_again(tmp_path):
+    """`smoother.adapt_faces`: the process model is chosen before the sensing axes are calibrated, on readings
+    the one-k model cannot follow (a 3-h flare-spec arc under 1 % gains and 0.5 deg tilts chose the walk and
+    ended 0.68 deg off, the faces model 0.23: docs/design/smoother.md).  On a 20-min arc whose sunlit faces
+    carry 0.03 A m² each, the walk's truth-started answer (5.6 deg off) gives a faces fit that scores lower and
+    is 0.43 deg off; `adapt_faces` keeps it where the axes were calibrated and the case's ``panels`` is
+    "auto", and does nothing where they were not, where the case fixes the model, or where the faces fit
+    worse (`faces_refit`'s rule: lower `fit_score` within ``chi2_accept``)."""
+    (tmp_path / "spec.toml").write_text(SPEC.format(duration=1201.0).replace("panel_Am2 = 0.0", "panel_Am2 = 0.03"))
+    simulate_spec(tmp_path / "spec.toml", tmp_path / "case")
+    case = load_case(tmp_path / "case" / "case.toml")
+    arc, truth = build_arc(case), read_truth(tmp_path / "case" / "truth.csv")
+    inertia = dyn.Inertia(case.inertia_kg_m2)
+    walk = SmootherSettings(panels="off")
+    layout = _layout(arc, truth, walk)
+    model = nlp.make_model(walk, arc.t_s[0], arc.t_s[-1], "linear")
+    sol = nlp.solve(arc, inertia, walk, model, _truth_initial(arc, truth, layout, model), 1.0, layout=layout)
+    assert sol.success and not sol.model.n_faces
+
+    def rms_deg(s):
+        has = s.layout.reading >= 0
+        idx = np.searchsorted(truth.t_s, arc.t_s[s.layout.reading[has]] - 1e-6)
+        return np.degrees(np.sqrt(np.mean(att.error_angle_rad(s.x_slots[has][:, :4], truth.q[idx]) ** 2)))
+
+    found = sm.Found(solution=sol, chi2_robust=sol.chi2_robust(1.0), accepted=True,
+                     stats={"events": [], "panels": "off", "sensing": {"adopted": True}})
+    out = sm.adapt_faces(found, arc, inertia, SmootherSettings(panels="auto"), 1.0)
+    rec = out.stats["faces_after_sensing"]
+    assert rec["chosen"] == "panels" and rec["panels_score"] < rec["walk_score"] and out.stats["panels"] == "on"
+    assert out.solution.model.n_faces and out.chi2_robust == rec["panels_chi2_robust"]
+    assert rms_deg(out.solution) < 0.2 * rms_deg(sol)
+    assert any(e.startswith("process model after the sensing calibration: panels") for e in out.stats["events"])
+    uncalibrated = dataclasses.replace(found, stats=dict(found.stats, sensing={"adopted": False}))
+    assert sm.adapt_faces(uncalibrated, arc, inertia, SmootherSettings(panels="auto"), 1.0) is uncalibrated
+    assert sm.adapt_faces(found, arc, inertia, SmootherSettings(panels="off"), 1.0) is found
+    # the rule's other side: the faces' fit kept out where it scores no better (chi2_accept below its fit)
+    refused, record = sm.faces_refit(sol, arc, inertia, SmootherSettings(panels="off", chi2_accept=0.9), 1.0)
+    assert refused is None and record["chosen"] == "walk" and record["panels_score"] == float("inf")
+
+
 @pytest.mark.slow
 def test_a_weakly_determined_answer_gets_second_opinions_turned_about_the_field(tmp_path):
     """Draw 12 of cases/sweeps/varied-missions.toml (3U at 0.21 deg/s), where the readings do not single out
