@@ -1111,9 +1111,12 @@ TORQUE_EVIDENCE_MIN = 10.0
 def log_evidence(sol: Solution) -> float:
     """The Laplace approximation of log p(readings | the priors' levels), up to a constant they do not change:
     -cost - log det(N)/2, N the Gauss-Newton information in the free unknowns (`covariance.linearisation`: the
-    first state, k, offsets, dipole, torques, ... with the nodes eliminated by the dynamics).  Every prior is on
-    unknowns scaled by their sigma (a torque is ``prior_tau`` times a unit unknown), so a level changes the
-    cost and N and not the priors' own normalisation.  -inf where N is not positive definite."""
+    first state, k, offsets, dipole, torques, ... with the nodes eliminated by the dynamics).  The torque's prior
+    is on unknowns scaled by its sigma (a torque is ``prior_tau`` times a unit unknown), so its level changes the
+    cost and N and not the prior's own normalisation, and the evidences of two levels compare as they are.  The
+    offsets' and the dipole's walks are priors on differences of unknowns of fixed scale: a level scaled by f
+    changes their normalisation by -n ln f (n the differences), which this leaves out (docs/design/smoother.md,
+    the bias walk's row).  -inf where N is not positive definite."""
     sign, logdet = np.linalg.slogdet(linearisation(sol)["N"])
     return float(-sol.cost - 0.5 * logdet) if sign > 0 else -np.inf
 
