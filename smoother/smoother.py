@@ -443,11 +443,10 @@ def find_solution(arc: Arc, inertia: dyn.Inertia, settings: SmootherSettings, se
             # every start meets the same sensing axes: where they account for the refusal, re-seeding is no use
             # (1 deg of tilt on a 1-h arc: eight starts and 444-896 s, all refused, before the calibration made
             # the first one 0.24 deg)
-            calibrations[best_attempt] = sensing_calibration(sol, chi2r, False, arc, settings, sigma)
-            tried = calibrations[best_attempt]
-            if tried is not None and tried[0] is not None:
+            calibrated = calibrations[best_attempt] = sensing_calibration(sol, chi2r, False, arc, settings, sigma)
+            if calibrated is not None and calibrated[0] is not None:
                 events.append(f"solve from seed candidate {attempt} not accepted: {why}; the sensing axes account "
-                              f"for it (score {tried[1]['score']:.4g}): no re-seed, the answer calibrated")
+                              f"for it (score {calibrated[1]['score']:.4g}): no re-seed, the answer calibrated")
                 break
         events.append(f"solve from seed candidate {attempt} not accepted: {why}; re-seeding from the next candidate")
         failed.fail(f"seed candidate {attempt}")

@@ -140,3 +140,22 @@ def test_a_refusal_the_sensing_axes_account_for_ends_the_reseeds_and_is_calibrat
     assert any("the sensing axes account for it" in e and "no re-seed" in e for e in events)
     assert any("sensing axes calibrated" in e and "now accepted" in e for e in events)
     assert est.stats["sensing"]["adopted"] and est.stats["sensing"]["chi2_robust"] <= settings.chi2_accept
+
+
+@pytest.mark.parametrize("way", ["sensing off", "score below SCORE_MIN"])
+def test_a_refusal_the_sensing_axes_do_not_account_for_is_reseeded(tilted_case, monkeypatch, way):
+    """The other side of the test above: where the calibration is not tried (``sensing = "off"``) or tried and
+    not kept (its score below `SCORE_MIN`), a refused fit is re-seeded from the next start as before, and the
+    arc ends refused with its status (806faa6 crashed here with a TypeError on the next start: the candidate
+    counter was reused for the calibration's result; the one-k side of the sensing sweep found it)."""
+    case, arc, truth = tilted_case
+    settings = SmootherSettings(chi2_accept=1.05, max_reseeds=1, second_opinions=False)
+    if way == "sensing off":
+        settings = dataclasses.replace(settings, sensing="off")
+    else:
+        monkeypatch.setattr(sensing, "SCORE_MIN", 1e12)
+    est = sm.smooth(arc, dyn.Inertia(case.inertia_kg_m2), settings, SeedSettings(population=120, generations=40))
+    assert not est.success and est.status.startswith("rejected")
+    assert len(est.stats["attempts"]) == 2
+    assert any("re-seeding from the next candidate" in e for e in est.stats["events"])
+    assert not any("the sensing axes account for it" in e for e in est.stats["events"])
