@@ -426,10 +426,19 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
         tk = np.asarray(model.dipole_knots_s, float)
         j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
         h = float(tk[j + 1] - tk[j])
-        row = z0_size(model) - 3
+        row = z0_size(model) - 3 - (3 if model.bias_integrated else 0)
         for a in range(3):
             A[row + a, ix["Md"].start + 3 * (j + 1) + a] = M_SCALE_AM2 / h
             A[row + a, ix["Md"].start + 3 * j + a] = -M_SCALE_AM2 / h
+    if model.bias_integrated:
+        # the offsets' slope over the knot interval that starts at (or holds) t_s, as the dipole's above
+        tk = np.asarray(model.bias_knots_s, float)
+        j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
+        h = float(tk[j + 1] - tk[j])
+        row = z0_size(model) - 3
+        for a in range(3):
+            A[row + a, ix["C"].start + 3 * (j + 1) + a] = C_SCALE / h
+            A[row + a, ix["C"].start + 3 * j + a] = -C_SCALE / h
     return A
 
 

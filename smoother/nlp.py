@@ -178,6 +178,7 @@ class Model:
     torque: bool
     normals: tuple = ()         # unit outward normals of the faces with a panel dipole (panels model), body axes
     field_knots_s: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (nf,) field-error knots; none: off
+    bias_integrated: bool = False   # the offsets an integrated random walk (a prior on their curvature), not a walk
 
     @property
     def n_faces(self) -> int:
@@ -616,7 +617,8 @@ class _LastCall(ca.Callback):
 
 def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int, torque: bool,
            settings: SmootherSettings, dipole_on: bool, threads: int = 1, patterns: dict | None = None,
-           normals: tuple = (), nfe: int = 0, lifted_residuals: bool = False) -> _Problem:
+           normals: tuple = (), nfe: int = 0, lifted_residuals: bool = False,
+           bias_integrated: bool = False) -> _Problem:
     """Build the NLP of one shape; everything data-dependent is a parameter.
 
     The unknowns w = (X, k, C, Md, T) are *lifted* for the solver: each
@@ -656,7 +658,7 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
                         *([ca.vec(Fl)] if nfe else []))
     wfull = ca.vertcat(wvec, lifted)
     slope0 = _carries_slope(nf, dipole_on, nm)
-    nz = _z0_length(nf, bool(nfe), slope0)      # the arrival cost's z0, `_z0_map`
+    nz = _z0_length(nf, bool(nfe), slope0, bias_integrated)      # the arrival cost's z0, `_z0_map`
     # parameters
     P = {
         "h": ca.MX.sym("h", 1, M), "b": ca.MX.sym("b", 3, (n_steps + 1) * M),
@@ -666,7 +668,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "Wf": ca.MX.sym("Wf", len(patterns["Wf"][0])), "Wf0": ca.MX.sym("Wf0", len(patterns["Wf0"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
-        "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
+        "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)),
+        "slope_c": ca.MX.sym("slope_c", max(nc - 1, 0)), "prior_c2": ca.MX.sym("prior_c2", max(nc - 2, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
         # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces, the
@@ -724,8 +727,14 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     e_read = readings(e_raw)
     e_terms = [e_read]
     n_read = int(e_read.shape[0])
-    if nc > 1:
+    if nc > 1 and not bias_integrated:
         e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
+    slopes_c = ca.diff(C, 1, 1) * ca.repmat(P["slope_c"].T, 3, 1) if nc > 1 else ca.MX(3, 0)
+    if bias_integrated:
+        # an integrated random walk: the first interval's slope with the walk's prior (prior_c[0]; none when an
+        # arrival cost carries it), then each change of slope at a knot (prior_c2, `_parameters`)
+        e_terms.append(slopes_c[:, 0] * C_SCALE / (P["prior_c"][0] * P["slope_c"][0]))
+        e_terms.append(ca.vec(ca.diff(slopes_c, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c2"].T, 3, 1)))
     accel = dipole_densities(settings)[1] > 0
     if dipole_on and nm > 1 and not (accel and nm > 2):
         e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))
@@ -747,7 +756,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     m0 = M_SCALE_AM2 * ca.mtimes(Md, Wmat["Wm0"]) if dipole_on else ca.MX.zeros(3, 1)
     f0 = [FE_SCALE_NT * ca.mtimes(Fe, Wmat["Wf0"])] if nfe else []
     s0 = [M_SCALE_AM2 * (Md[:, 1] - Md[:, 0]) * P["slope_m"][0]] if slope0 else []
-    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0, *s0)
+    sc0 = [C_SCALE * slopes_c[:, 0]] if bias_integrated else []
+    z0 = ca.vertcat(Xphys[:, 0], k, c0, m0, M_SCALE_AM2 * D, *f0, *s0, *sc0)
     e_terms.append(ca.mtimes(P["z0_sqrt_info"], z0 - P["z0_mean"]))
     E = ca.vertcat(*e_terms)
     E_prior = ca.vertcat(*e_terms[1:])
@@ -870,7 +880,7 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
     threads = eval_threads()
     key = (tuple(np.ravel(inertia.J)), layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
            settings.robust, settings.hessian, settings.max_iter, dipole_on, threads, model.normals,
-           dipole_densities(settings)[1] > 0, model.n_field, lifted_residuals)
+           dipole_densities(settings)[1] > 0, model.n_field, lifted_residuals, model.bias_integrated)
     patterns = weight_patterns(layout, model)
     key = key + (tuple(sorted(patterns.items())),)
     if key in _SOLVERS:
@@ -880,7 +890,8 @@ def get_problem(inertia: dyn.Inertia, layout: Layout, model: Model, settings: Sm
             _SOLVERS.pop(next(iter(_SOLVERS)))
         _SOLVERS[key] = _build(inertia, layout.M, layout.S, layout.P, nm, len(model.bias_knots_s), model.torque,
                                settings, dipole_on, threads=threads, patterns=patterns, normals=model.normals,
-                               nfe=model.n_field, lifted_residuals=lifted_residuals)
+                               nfe=model.n_field, lifted_residuals=lifted_residuals,
+                               bias_integrated=model.bias_integrated)
     return _SOLVERS[key]
 
 
@@ -1045,6 +1056,14 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     Wm = hat_weights(mid, model.dipole_knots_s) if model.dipole != "none" else np.zeros((M, 1))
     dkc = np.diff(model.bias_knots_s)
     prior_c = settings.sigma_bias_nT * k_ref * np.sqrt(np.maximum(dkc, 1e-9)) if len(dkc) else np.zeros(0)
+    slope_c = 1.0 / np.maximum(dkc, 1e-9) if len(dkc) else np.zeros(0)
+    if len(dkc) > 1:
+        # an integrated walk of density q: the change of slope between intervals h1, h2 has variance
+        # q² (h1 + h2) / 3 (exact at equal spacing: the second difference's 2 q² h³ / 3 over h²)
+        h1, h2 = np.maximum(dkc[:-1], 1e-9), np.maximum(dkc[1:], 1e-9)
+        prior_c2 = settings.sigma_bias_accel_nT * k_ref * np.sqrt((h1 + h2) / 3.0)
+    else:
+        prior_c2 = np.zeros(0)
     dkm = np.diff(model.dipole_knots_s) if model.dipole == "linear" else np.zeros(0)
     walk, accel = dipole_densities(settings)
     prior_m = walk * np.sqrt(np.maximum(dkm, 1e-9)) if len(dkm) else np.zeros(0)
@@ -1067,10 +1086,14 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
     n_prior = len(prior.mean) if prior.active else 0
     carried = {"faces": bool(model.n_faces) and n_prior >= _z0_length(model.n_faces, False, False),
                "field": bool(model.n_field) and n_prior >= _z0_length(model.n_faces, True, False),
-               "slope": carries_slope(model) and n_prior == nz}
+               "slope": carries_slope(model) and n_prior == nz,
+               "bias_slope": model.bias_integrated and n_prior == nz}
     if carried["slope"] and accel == 0.0 and len(prior_m):
         # the first interval's walk increment is in the carried slope's information already
         prior_m = np.concatenate([[OFF_SIGMA], prior_m[1:]])
+    if carried["bias_slope"]:
+        # the first interval's slope is the arrival cost's (its walk prior was the first window's)
+        prior_c = np.concatenate([[OFF_SIGMA], prior_c[1:]])
     if prior.active:
         if len(prior.mean) not in (len(Z0_NAMES), _z0_length(model.n_faces, False, False), nz):
             raise ValueError(f"an arrival cost of {len(prior.mean)} components for a model with {nz}")
@@ -1085,7 +1108,7 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "h": layout.step_s, "b": b.T, "r": r.T, "bs": bs.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
         "y": y.T, "w": w.T, "ca": ca_.reshape(-1, P + 1).T, "cb": cb_.reshape(-1, P + 1).T, "Wc": Wc, "Wm": Wm,
         "sigma": sigma, "k_ref": k_ref,
-        "huber": settings.huber_threshold, "prior_c": prior_c, "prior_m": prior_m, "prior_tau": tau_sigma,
+        "huber": settings.huber_threshold, "prior_c": prior_c, "slope_c": slope_c, "prior_c2": prior_c2, "prior_m": prior_m, "prior_tau": tau_sigma,
         "slope_m": slope_m, "prior_m2": prior_m2,
         "z0_mean": z0_mean, "z0_sqrt_info": z0_info,
         "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
@@ -1246,7 +1269,8 @@ def make_model(settings: SmootherSettings, t0_s: float, t1_s: float, dipole: str
     normals = panel_normals(settings) if settings.panels == "on" else ()
     fk = knot_times(t0_s, t1_s, settings.field_error_knot_s) if settings.field_error_nT > 0 else np.zeros(0)
     return Model(dipole=dipole, dipole_knots_s=dk, bias_knots_s=bk, torque=settings.sigma_torque_Nm > 0,
-                 normals=normals, field_knots_s=fk)
+                 normals=normals, field_knots_s=fk,
+                 bias_integrated=settings.bias_process == "integrated" and len(bk) > 2)
 
 
 def panel_normals(settings: SmootherSettings) -> tuple:
@@ -1337,13 +1361,14 @@ def initial_from(prev: Solution, layout: Layout, model: Model, arc: Arc, inertia
 
 def z0_size(model: Model) -> int:
     """Components of the arrival-cost vector z0: `Z0_NAMES`, the faces' 3F, the field error's 3 if on, the
-    dipole's slope's 3 if carried (`carries_slope`)."""
-    return _z0_length(model.n_faces, bool(model.n_field), carries_slope(model))
+    dipole's slope's 3 if carried (`carries_slope`), the offsets' slope's 3 if they are an integrated walk."""
+    return _z0_length(model.n_faces, bool(model.n_field), carries_slope(model), model.bias_integrated)
 
 
-def _z0_length(n_faces: int, field: bool, slope: bool) -> int:
-    """z0's length, in its order: `Z0_NAMES`, the faces' 3 each, the field error's 3, the dipole's slope's 3."""
-    return len(Z0_NAMES) + 3 * n_faces + (3 if field else 0) + (3 if slope else 0)
+def _z0_length(n_faces: int, field: bool, slope: bool, bias_slope: bool = False) -> int:
+    """z0's length, in its order: `Z0_NAMES`, the faces' 3 each, the field error's 3, the dipole's slope's 3,
+    the offsets' slope's 3."""
+    return len(Z0_NAMES) + 3 * n_faces + (3 if field else 0) + (3 if slope else 0) + (3 if bias_slope else 0)
 
 
 def carries_slope(model: Model) -> bool:

@@ -42,6 +42,14 @@ class SmootherSettings:
                             exclusive_minimum=True)
     sigma_bias_nT: float = _f(5.0, "bias random-walk density, nT / sqrt(s) (same meaning and default as [ekf])",
                               minimum=0.0, exclusive_minimum=True)
+    bias_process: str = _f("integrated", "the bias knots' prior: walk (a random walk of density sigma_bias_nT, the "
+                           "published filter's) or integrated (an integrated random walk of density "
+                           "sigma_bias_accel_nT: a prior on the drift's curvature, its first slope with the walk's "
+                           "prior; a thermal drift is smooth.  docs/design/smoother.md)",
+                           choices=("walk", "integrated"))
+    sigma_bias_accel_nT: float = _f(0.05, "density of the noise driving the bias's rate when bias_process = "
+                                    "integrated, nT / s^1.5: the prior 1-sigma change of slope at a knot is this "
+                                    "times sqrt(2 spacing / 3)", minimum=0.0, exclusive_minimum=True)
     sigma_torque_Nm: float = _f(2e-7, "disturbance-torque white-noise density, N m / sqrt(Hz): each shooting "
                                 "interval gets a constant torque of prior 1-sigma density / sqrt(interval); "
                                 "0 switches it off.  2e-7: the low-frequency density sigma sqrt(2 tau) of a "

@@ -64,9 +64,10 @@ from .evaluate import CHI2_3_95
 from .results import Estimate, ParameterSeries
 from .settings import SmootherSettings, WindowSettings
 
-#: In the checkpoints' key: 3 since the arrival cost carries the dipole's rate (`nlp.carries_slope`: a
-#: window's parameter vector holds a longer z0, so an older checkpoint cannot be rebuilt and is not resumed).
-CHECKPOINT_VERSION = 3
+#: In the checkpoints' key: 4 since the arrival cost carries the offsets' rate (`nlp.Model.bias_integrated`), 3
+#: since it carries the dipole's (`nlp.carries_slope`): a window's parameter vector holds a longer z0, so an
+#: older checkpoint cannot be rebuilt and is not resumed.
+CHECKPOINT_VERSION = 4
 
 
 @dataclass(frozen=True)

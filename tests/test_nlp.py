@@ -379,6 +379,39 @@ def test_the_field_error_enters_the_readings_and_carries_its_gauss_markov_prior(
     assert not np.any(E[n + len(prior):])
 
 
+@pytest.mark.parametrize("process", ["walk", "integrated"])
+def test_the_offsets_carry_the_prior_of_their_process(short_case, process):
+    """The bias knots' prior terms, after the readings: a walk's on each difference, sigma_bias_nT sqrt(h); an
+    integrated walk's on the first interval's slope (the walk's, sigma_bias_nT / sqrt(h)) and on each change of
+    slope between intervals h1, h2 (sigma_bias_accel_nT sqrt((h1 + h2) / 3)), all in sensor units (x k)."""
+    case, arc, truth = short_case
+    arc = arc.slice(0.0, 580.0)
+    settings = SmootherSettings(robust="l2", dipole="constant", bias="linear", bias_knot_s=100.0,
+                                bias_process=process, sigma_bias_nT=5.0, sigma_bias_accel_nT=0.05,
+                                sigma_torque_Nm=0.0)
+    layout = _layout(arc, truth, settings)
+    model = nlp.make_model(settings, arc.t_s[0], arc.t_s[-1], "constant")
+    nc = len(model.bias_knots_s)
+    assert nc >= 4 and model.bias_integrated == (process == "integrated")
+    prob = nlp.get_problem(dyn.Inertia(case.inertia_kg_m2), layout, model, settings)
+    init = _truth_initial(arc, truth, layout, model)
+    c = init.c_knots + init.k * 60.0 * np.random.default_rng(5).standard_normal((nc, 3))
+    init.c_knots = c
+    p = nlp._parameters(prob, arc, layout, model, settings, 1.0, init.k, nlp.Prior())
+    _, E = (np.array(v).ravel() for v in prob.residual_fn(nlp._pack(prob, init, init.k, model, layout.M), p))
+    h = np.diff(model.bias_knots_s)[:, None]                 # 580 s in spacings of 96.7 s
+    slope = np.diff(c, axis=0) / h
+    if process == "walk":
+        prior = (np.diff(c, axis=0) / (5.0 * init.k * np.sqrt(h))).ravel()
+    else:
+        first = slope[0] / (5.0 * init.k / np.sqrt(h[0]))
+        change = np.diff(slope, axis=0) / (0.05 * init.k * np.sqrt((h[:-1] + h[1:]) / 3.0))
+        prior = np.concatenate([first, change.ravel()])
+    n = layout.M * layout.S
+    np.testing.assert_allclose(E[n:n + len(prior)], prior, rtol=1e-9)
+    assert not np.any(E[n + len(prior):])
+
+
 @pytest.mark.parametrize("key, value", [("shooting_interval_s", 0.0), ("shooting_interval_s", -5.0),
                                         ("max_step_s", 0.0)])
 def test_non_positive_intervals_are_one_line_errors(tmp_path, short_case, key, value):
