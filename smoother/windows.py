@@ -179,7 +179,8 @@ def save_checkpoint(folder: Path, r: WindowResult, key: str) -> None:
             "accepted": r.accepted, "record": r.record, "k": r.k, "sigma_k": r.sigma_k, "k_ref": r.k_ref,
             "solver_stats": r.solver_stats,
             "model": None if r.model is None else {"dipole": r.model.dipole, "torque": r.model.torque,
-                                                        "normals": [list(n) for n in r.model.normals]}}
+                                                        "normals": [list(n) for n in r.model.normals],
+                                                        "bias_integrated": r.model.bias_integrated}}
     arrays = {"t_s": r.t_s, "q": r.q, "omega": r.omega, "cov_att": r.cov_att, "sigma_omega": r.sigma_omega,
               "residual": r.residual, **_series_arrays("bias", r.bias), **_series_arrays("dipole", r.dipole),
               **(_series_arrays("field", r.field_error) if r.field_error is not None else {}),
@@ -214,7 +215,8 @@ def load_checkpoints(folder: Path, key: str, windows: list[Window]) -> list[Wind
                 model = nlp.Model(dipole=meta["model"]["dipole"], dipole_knots_s=z["dipole_knots"],
                                   bias_knots_s=z["bias_knots"], torque=meta["model"]["torque"],
                                   normals=tuple(tuple(n) for n in meta["model"].get("normals", ())),
-                                  field_knots_s=z["field_knots"] if "field_knots" in z.files else np.zeros(0))
+                                  field_knots_s=z["field_knots"] if "field_knots" in z.files else np.zeros(0),
+                                  bias_integrated=bool(meta["model"].get("bias_integrated", False)))
                 w_opt, p_val = z["w_opt"], z["p_val"]
             out.append(WindowResult(window=Window(**meta["window"]), accepted=meta["accepted"],
                                     record=meta["record"], t_s=z["t_s"], q=z["q"], omega=z["omega"],

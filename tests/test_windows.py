@@ -507,6 +507,32 @@ def test_the_arrival_cost_carries_the_dipoles_rate_of_the_panels_models_integrat
     assert dm.max() < 0.25 and np.max(da / sa) < 0.07, (dm.max(), np.max(da / sa))
 
 
+def test_the_arrival_cost_carries_the_offsets_rate_of_their_integrated_walk(arc_20min, tmp_path):
+    """The offsets as an integrated walk (the default ``bias_process``): their state at a time is their value
+    and their rate, both carried into the next window, whose first interval then has no slope prior of its own.
+    The chain's last window holds the batch's offsets within 0.003 sigma and its attitude within 0.004 (measured;
+    with the rate's rows of the arrival cost zeroed, 0.27 and 0.12); a checkpoint keeps the model's process, so
+    a resumed window is rebuilt as it was."""
+    case, arc, truth = arc_20min
+    settings = SmootherSettings(dipole="constant", bias="linear", bias_knot_s=60.0, sigma_torque_Nm=0.0,
+                                bias_process="integrated")
+    ws = WindowSettings(length_s=600.0, overlap_s=300.0)
+    results, eb, batch, last_sol = _chain(arc, truth, dyn.Inertia(case.inertia_kg_m2), settings, ws)
+    walk = dataclasses.replace(batch.model, bias_integrated=False)
+    assert batch.model.bias_integrated and nlp.z0_size(batch.model) == nlp.z0_size(walk) + 3
+    last = results[-1]
+    kn = np.searchsorted(eb.bias_nT.t_s, last.bias.t_s - 1e-6)        # the window's knots are the batch's
+    np.testing.assert_allclose(eb.bias_nT.t_s[kn], last.bias.t_s)
+    db = np.abs(last.bias.value - eb.bias_nT.value[kn]) / eb.bias_nT.sigma[kn]
+    idx = np.searchsorted(eb.t_s, last.t_s - 1e-6)
+    da = np.degrees(att.error_angle_rad(last.q, eb.q[idx]))
+    sa = np.degrees(np.sqrt(np.trace(eb.cov_att_rad2[idx], axis1=1, axis2=2)))
+    assert db.max() < 0.05 and np.max(da / sa) < 0.03, (db.max(), np.max(da / sa))
+    wn.save_checkpoint(tmp_path, last, "key")
+    back = wn.load_checkpoints(tmp_path, "key", [last.window])[0]
+    assert back.model.bias_integrated and np.array_equal(back.model.bias_knots_s, last.model.bias_knots_s)
+
+
 def test_a_windowed_runs_chi_square_weighs_jittered_readings_as_its_windows_do(tmp_path):
     """On readings weighted for their timing jitter (`arc.with_jitter`) the stitched run's robust chi2/n is
     that of the weighted residuals, as each window's acceptance test reads them, not of the raw ones (which
