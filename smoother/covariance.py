@@ -420,26 +420,24 @@ def _z0_map(sol: Solution, t_s: float) -> np.ndarray:
         for a in range(3):
             A[14 + 3 * model.n_faces + a, ix["F"].start + a + 3 * np.arange(len(wf))] = FE_SCALE_NT * wf
     if carries_slope(model):
-        # the slope over the knot interval that starts at (or holds) t_s: (m_{j+1} - m_j) / h_j; the next window's
-        # first interval starts at t_s when the windows' step is a multiple of the knot spacing (4800 and 60 s
-        # by default), else the two rates are of intervals offset by less than a spacing
-        tk = np.asarray(model.dipole_knots_s, float)
-        j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
-        h = float(tk[j + 1] - tk[j])
-        row = z0_size(model) - 3 - (3 if model.bias_integrated else 0)
-        for a in range(3):
-            A[row + a, ix["Md"].start + 3 * (j + 1) + a] = M_SCALE_AM2 / h
-            A[row + a, ix["Md"].start + 3 * j + a] = -M_SCALE_AM2 / h
+        _slope_rows(A, z0_size(model) - 3 - (3 if model.bias_integrated else 0), ix["Md"].start,
+                    model.dipole_knots_s, t_s, M_SCALE_AM2)
     if model.bias_integrated:
-        # the offsets' slope over the knot interval that starts at (or holds) t_s, as the dipole's above
-        tk = np.asarray(model.bias_knots_s, float)
-        j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
-        h = float(tk[j + 1] - tk[j])
-        row = z0_size(model) - 3
-        for a in range(3):
-            A[row + a, ix["C"].start + 3 * (j + 1) + a] = C_SCALE / h
-            A[row + a, ix["C"].start + 3 * j + a] = -C_SCALE / h
+        _slope_rows(A, z0_size(model) - 3, ix["C"].start, model.bias_knots_s, t_s, C_SCALE)
     return A
+
+
+def _slope_rows(A: np.ndarray, row: int, start: int, knots_s, t_s: float, scale: float) -> None:
+    """Rows ``row..row+2`` of A: a knotted 3-vector's slope over the knot interval that starts at (or holds)
+    ``t_s``, (v_{j+1} - v_j) / h_j, its knots at ``start + 3 j + axis`` of w.  The next window's first interval
+    starts at t_s when the windows' step is a multiple of the knot spacing (4800 and 60 s by default), else
+    the two rates are of intervals offset by less than a spacing."""
+    tk = np.asarray(knots_s, float)
+    j = int(np.clip(np.searchsorted(tk, t_s + 1e-6, side="right") - 1, 0, len(tk) - 2))
+    h = float(tk[j + 1] - tk[j])
+    for a in range(3):
+        A[row + a, start + 3 * (j + 1) + a] = scale / h
+        A[row + a, start + 3 * j + a] = -scale / h
 
 
 def arrival_prior(sol: Solution, t_s: float) -> tuple[Prior, np.ndarray]:
