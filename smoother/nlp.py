@@ -22,8 +22,9 @@ depends only on ``(M, S, P, knots)`` and is built once per shape and reused
 (across continuation stages, windows and sweeps: `_SOLVERS`).
 
 Objective: ½‖E‖² with E the stacked residuals: readings ``(y − ŷ)/σ`` through a
-pseudo-Huber square-root kernel when ``robust = huber``, the dipole and bias
-random-walk priors between knots, the torque prior, the field error's
+pseudo-Huber square-root kernel when ``robust = huber``, the dipole's
+random-walk priors between knots, the offsets' (a walk, or an integrated walk: a
+prior on each change of slope, ``bias_process``), the torque prior, the field error's
 Gauss-Markov prior and the arrival cost of a window.  The Hessian is
 Gauss-Newton (``JᵀJ``) by default, exact on request.
 """
@@ -668,8 +669,8 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
         "Wc": ca.MX.sym("Wc", len(patterns["Wc"][0])), "Wm": ca.MX.sym("Wm", len(patterns["Wm"][0])),
         "Wf": ca.MX.sym("Wf", len(patterns["Wf"][0])), "Wf0": ca.MX.sym("Wf0", len(patterns["Wf0"][0])),
         "sigma": ca.MX.sym("sigma"), "k_ref": ca.MX.sym("k_ref"), "huber": ca.MX.sym("huber"),
-        "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)),
-        "slope_c": ca.MX.sym("slope_c", max(nc - 1, 0)), "prior_c2": ca.MX.sym("prior_c2", max(nc - 2, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
+        "prior_c": ca.MX.sym("prior_c", max(nc - 1, 0)), "slope_c": ca.MX.sym("slope_c", max(nc - 1, 0)),
+        "prior_c2": ca.MX.sym("prior_c2", max(nc - 2, 0)), "prior_m": ca.MX.sym("prior_m", max(nm - 1, 0)),
         "slope_m": ca.MX.sym("slope_m", max(nm - 1, 0)), "prior_m2": ca.MX.sym("prior_m2", max(nm - 2, 0)),
         "prior_tau": ca.MX.sym("prior_tau"),
         # arrival cost (windows): prior mean and sqrt-information of z0 = (x(t0), k, c(t0), m(t0), faces, the
@@ -1108,7 +1109,8 @@ def _parameters(prob: _Problem, arc: Arc, layout: Layout, model: Model, settings
         "h": layout.step_s, "b": b.T, "r": r.T, "bs": bs.reshape(-1, 3).T, "oh": oh.reshape(-1, 3).T,
         "y": y.T, "w": w.T, "ca": ca_.reshape(-1, P + 1).T, "cb": cb_.reshape(-1, P + 1).T, "Wc": Wc, "Wm": Wm,
         "sigma": sigma, "k_ref": k_ref,
-        "huber": settings.huber_threshold, "prior_c": prior_c, "slope_c": slope_c, "prior_c2": prior_c2, "prior_m": prior_m, "prior_tau": tau_sigma,
+        "huber": settings.huber_threshold, "prior_c": prior_c, "slope_c": slope_c, "prior_c2": prior_c2,
+        "prior_m": prior_m, "prior_tau": tau_sigma,
         "slope_m": slope_m, "prior_m2": prior_m2,
         "z0_mean": z0_mean, "z0_sqrt_info": z0_info,
         "Wc0": hat_weights(layout.node_t_s[:1], model.bias_knots_s)[0],
