@@ -728,14 +728,14 @@ def _build(inertia: dyn.Inertia, M: int, S: int, n_steps: int, nm: int, nc: int,
     e_read = readings(e_raw)
     e_terms = [e_read]
     n_read = int(e_read.shape[0])
-    if nc > 1 and not bias_integrated:
-        e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
-    slopes_c = ca.diff(C, 1, 1) * ca.repmat(P["slope_c"].T, 3, 1) if nc > 1 else ca.MX(3, 0)
     if bias_integrated:
         # an integrated random walk: the first interval's slope with the walk's prior (prior_c[0]; none when an
         # arrival cost carries it), then each change of slope at a knot (prior_c2, `_parameters`)
+        slopes_c = ca.diff(C, 1, 1) * ca.repmat(P["slope_c"].T, 3, 1)
         e_terms.append(slopes_c[:, 0] * C_SCALE / (P["prior_c"][0] * P["slope_c"][0]))
         e_terms.append(ca.vec(ca.diff(slopes_c, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c2"].T, 3, 1)))
+    elif nc > 1:
+        e_terms.append(ca.vec(ca.diff(C, 1, 1)) * C_SCALE / ca.vec(ca.repmat(P["prior_c"].T, 3, 1)))
     accel = dipole_densities(settings)[1] > 0
     if dipole_on and nm > 1 and not (accel and nm > 2):
         e_terms.append(ca.vec(ca.diff(Md, 1, 1)) * M_SCALE_AM2 / ca.vec(ca.repmat(P["prior_m"].T, 3, 1)))

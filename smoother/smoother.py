@@ -605,17 +605,27 @@ def _faces_check(answer: Answer, best_from: tuple, search: Search,
     alt, stages = search.solve_from(dataclasses.replace(alt_settings, rigid_check=False), start, covered_s)
     alt_chi2 = alt.chi2_robust(sigma)
     whole = search.record("faces", alt, alt_chi2, stages)
-    record = {"walk_chi2_robust": answer.chi2_robust, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
-              "walk_score": fit_score(answer.solution, sigma), "chosen": "walk"}
-    if not (whole and alt.success and alt_chi2 <= settings.chi2_accept):
+    record = _faces_against_walk(answer.solution, answer.chi2_robust, alt, alt_chi2, whole, settings, sigma)
+    if record["chosen"] == "panels":
+        return Answer(alt, alt_chi2, len(search.attempts) - 1), alt_settings, record
+    return answer, settings, record
+
+
+def _faces_against_walk(walk: Solution, walk_chi2: float, alt: Solution, alt_chi2: float, usable: bool,
+                        settings: SmootherSettings, sigma: float, **extra) -> dict:
+    """The record of the faces' fit ``alt`` against the walk's ``walk`` (`_faces_check`, `faces_refit`): the
+    faces chosen where their fit is ``usable`` (the caller's own condition), converged within ``chi2_accept``,
+    and scores lower by `fit_score`.  ``extra`` items follow the fits' status in the record."""
+    record = {"walk_chi2_robust": walk_chi2, "panels_chi2_robust": alt_chi2, "panels_status": alt.status,
+              **extra, "walk_score": fit_score(walk, sigma), "chosen": "walk"}
+    if not (usable and alt.success and alt_chi2 <= settings.chi2_accept):
         record["panels_score"] = float("inf")
         record["why"] = f"the faces' fit ended {alt.status} at robust chi2/n {alt_chi2:.3g}"
-        return answer, settings, record
+        return record
     record["panels_score"] = fit_score(alt, sigma)
     if record["panels_score"] < record["walk_score"]:
         record["chosen"] = "panels"
-        return Answer(alt, alt_chi2, len(search.attempts) - 1), alt_settings, record
-    return answer, settings, record
+    return record
 
 
 #: Turns (deg) about the body-frame field at the first node of the starts that give a weakly determined answer
@@ -1222,18 +1232,9 @@ def faces_refit(sol: Solution, arc: Arc, inertia: dyn.Inertia, settings: Smoothe
     init = initial_from(sol, sol.layout, model, arc, inertia, settings.max_step_s)
     alt = solve(arc, inertia, fs, model, init, sigma, layout=sol.layout)
     alt_chi2 = alt.chi2_robust(sigma)
-    record = {"walk_chi2_robust": sol.chi2_robust(sigma), "panels_chi2_robust": alt_chi2,
-              "panels_status": alt.status, "iterations": alt.iterations, "solve_s": alt.solve_s,
-              "walk_score": fit_score(sol, sigma), "chosen": "walk"}
-    if not (alt.success and np.all(np.isfinite(alt.w_opt)) and alt_chi2 <= settings.chi2_accept):
-        record["panels_score"] = float("inf")
-        record["why"] = f"the faces' fit ended {alt.status} at robust chi2/n {alt_chi2:.3g}"
-        return None, record
-    record["panels_score"] = fit_score(alt, sigma)
-    if record["panels_score"] >= record["walk_score"]:
-        return None, record
-    record["chosen"] = "panels"
-    return alt, record
+    record = _faces_against_walk(sol, sol.chi2_robust(sigma), alt, alt_chi2, bool(np.all(np.isfinite(alt.w_opt))),
+                                 settings, sigma, iterations=alt.iterations, solve_s=alt.solve_s)
+    return (alt if record["chosen"] == "panels" else None), record
 
 
 def refits_faces(sol: Solution, resolved: SmootherSettings, calibrated: bool, t1_s: float) -> bool:
